@@ -56,8 +56,7 @@ def shield_repair(model, guard: ValueGrid, x, u, dt: float, gamma: float, steps:
 
 def _band(guard: ValueGrid, band: float):
     """Gradients ``(n, ndim)`` of the ``n`` grid nodes with ``0 < V < band``, and their mask ``(*shape)``."""
-    table = guard.field.node_values()
-    values, grads = table[..., 0], table[..., 1:]
+    values, grads = guard.values(), guard.node_gradient()
     near = (values > 0) & (values < band)
     return grads[near], near
 

@@ -4,9 +4,9 @@ A :class:`GridSpec` holds the static axes (lower corner, spacing, shape, which
 dimensions are periodic). A :class:`GridField` stores ``C`` channels in one flat,
 cell-major table (each cell's corners in one contiguous row), so a lookup reads one row
 per query; the same lookup code runs under ``vmap`` and inside the fused GPU kernel,
-where the table is a kernel reference. A :class:`ValueGrid` is a one-channel field of
-``V``; its gradient is the exact gradient of the multilinear interpolant, from the same
-row.
+where the table is a kernel reference. A :class:`ValueGrid` is a field whose channels
+are ``V`` and its node gradient (central differences), so value and gradient come from
+one trilinear lookup of one row.
 
 A query outside a non-periodic axis returns the field's ``outside`` values: for a
 value function that is a negative number (unsafe) and a zero gradient, never NaN.
@@ -117,21 +117,6 @@ def multilinear(corners: Sequence, frac: Sequence):
     return vals[0]
 
 
-def multilinear_with_slopes(corners: Sequence, frac: Sequence) -> tuple:
-    """:func:`multilinear` and its derivative along each cell fraction (exact, not differenced).
-
-    Returns:
-        ``(value, (d value / d frac_0, ..., d value / d frac_{d-1}))``.
-    """
-    frac = tuple(frac)
-    if not frac:
-        return corners[0], ()
-    lo, hi = list(corners[0::2]), list(corners[1::2])
-    f = frac[-1]
-    value, slopes = multilinear_with_slopes([a + f * (b - a) for a, b in zip(lo, hi)], frac[:-1])
-    return value, slopes + (multilinear([b - a for a, b in zip(lo, hi)], frac[:-1]),)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Cell:
@@ -153,16 +138,17 @@ class Cell:
 class GridField:
     """``C`` channels on a :class:`GridSpec`, multilinearly interpolated.
 
-    The table is cell-major: row ``r`` (C order over :attr:`cell_shape`) holds the
-    ``2^d`` corners of cell ``r`` (C order), each with its ``C`` channels. A lookup is
-    then one contiguous row per query: on a CPU one gather of ``2^d * C`` floats (XLA
-    pays per gathered element and per consumer, so whole contiguous rows beat strided
-    blocks), in a kernel ``2^d * C`` loads from one or two cache lines. A periodic
-    axis has as many cells as nodes (the last cell wraps to node 0), so a lookup needs
-    no wrap-around arithmetic. The price is ``2^d`` copies of every node.
+    The table is cell-major: row ``r`` (C order over :attr:`cell_shape`) holds, channel
+    after channel, the values at the ``2^d`` corners of cell ``r`` (C order). A lookup
+    then reads one contiguous span of one row per query: on a CPU one gather of the
+    requested channels' ``2^d`` values each (XLA pays per gathered element, and
+    contiguous rows miss the cache far less than the ``2^d`` strided nodes), in a kernel
+    ``2^d`` loads per channel from one or two cache lines. A periodic axis has as many
+    cells as nodes (the last cell wraps to node 0), so a lookup needs no wrap-around
+    arithmetic. The price is ``2^d`` copies of every node.
 
     Attributes:
-        table: ``(prod(cell_shape) * 2^d * C,)`` float32.
+        table: ``(prod(cell_shape) * C * 2^d,)`` float32.
         spec: the static axes.
         channels: ``C``.
         outside: per-channel values returned for queries outside a non-periodic axis.
@@ -180,7 +166,7 @@ class GridField:
 
     @property
     def row_width(self) -> int:
-        """Floats per cell row: ``2^d * C``."""
+        """Floats per cell row: ``C * 2^d``."""
         return 2 ** self.spec.ndim * self.channels
 
     @classmethod
@@ -201,7 +187,7 @@ class GridField:
         field = cls(jnp.zeros((0,), jnp.float32), spec, channels, outside)
         cells = field.cell_shape
         rows = np.stack([padded[tuple(slice(b, b + n) for b, n in zip(corner, cells))]
-                         for corner in _corners(spec.ndim)], axis=spec.ndim)
+                         for corner in _corners(spec.ndim)], axis=-1)
         return cls(jnp.asarray(rows.reshape(-1)), spec, channels, outside)
 
     def locate(self, x: Sequence) -> Cell:
@@ -234,24 +220,30 @@ class GridField:
         return row
 
     def corner_values(self, cell: Cell, channels: Sequence[int]) -> list:
-        """``[corner][channel]`` arrays of the query shape, for the requested channels.
+        """``[channel][corner]`` arrays of the query shape, for the requested channels.
 
-        Works with ``self.table`` a JAX array (one gather of whole rows) or a Pallas
-        reference (any object that supports ``table[int_array]``: one load per corner
-        and channel).
+        Works with ``self.table`` a JAX array (one gather per query of the contiguous
+        span of the row that holds the requested channels, or of the whole row if it
+        fits one 64-byte cache line) or a Pallas reference (any object that supports
+        ``table[int_array]``: one load per corner and channel).
         """
         row = self.row_index(cell)
-        c, width = self.channels, self.row_width
         n_corners = 2 ** self.spec.ndim
         if isinstance(jax.typeof(self.table), jax.core.ShapedArray):
+            # A row within one cache line is read whole: it costs the same, and lookups of
+            # different channels at the same points then share one gather.
+            whole = self.row_width * 4 <= 64
+            first, last = (0, self.channels - 1) if whole else (min(channels), max(channels))
+            span = (last - first + 1) * n_corners
+            start = jnp.stack([row.reshape(-1), jnp.full(row.size, first * n_corners, jnp.int32)], -1)
             rows = jax.lax.gather(
-                self.table.reshape(-1, width), row.reshape(-1, 1),
-                jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0,)),
-                slice_sizes=(1, width), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
-            ).reshape(jnp.shape(row) + (n_corners, c))
-            return [[rows[..., j, ch] for ch in channels] for j in range(n_corners)]
-        base = row * width
-        return [[self.table[base + (j * c + ch)] for ch in channels] for j in range(n_corners)]
+                self.table.reshape(-1, self.row_width), start,
+                jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0, 1)),
+                slice_sizes=(1, span), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+            ).reshape(jnp.shape(row) + (last - first + 1, n_corners))
+            return [[rows[..., ch - first, j] for j in range(n_corners)] for ch in channels]
+        base = row * self.row_width
+        return [[self.table[base + (ch * n_corners + j)] for j in range(n_corners)] for ch in channels]
 
     def lookup_parts(self, x: Sequence, channels: Sequence[int] | None = None) -> tuple:
         """Interpolates channels at ``x`` given as ``ndim`` arrays of one shape.
@@ -266,22 +258,8 @@ class GridField:
         wanted = tuple(range(self.channels)) if channels is None else tuple(channels)
         cell = self.locate(x)
         corners = self.corner_values(cell, wanted)
-        out = tuple(jnp.where(cell.inside, multilinear([cv[j] for cv in corners], cell.frac), self.outside[ch])
-                    for j, ch in enumerate(wanted))
-        return _computed_once(self.table, out)
-
-    def lookup_with_gradient_parts(self, x: Sequence, channel: int = 0) -> tuple:
-        """One channel and its exact gradient (of the interpolant) at ``x`` given as parts.
-
-        Returns:
-            ``(value, (d value / d x_0, ...))``; outside: the channel's ``outside`` value
-            and a zero gradient.
-        """
-        cell = self.locate(x)
-        corners = self.corner_values(cell, (channel,))
-        value, slopes = multilinear_with_slopes([cv[0] for cv in corners], cell.frac)
-        grad = tuple(jnp.where(cell.inside, s * (1.0 / h), 0.0) for s, h in zip(slopes, self.spec.spacing))
-        return _computed_once(self.table, (jnp.where(cell.inside, value, self.outside[channel]), grad))
+        return tuple(jnp.where(cell.inside, multilinear(corners[j], cell.frac), self.outside[ch])
+                     for j, ch in enumerate(wanted))
 
     def lookup(self, x) -> jax.Array:
         """Interpolates at ``x (..., ndim)``; returns ``(..., C)``."""
@@ -293,22 +271,11 @@ class GridField:
     def node_values(self) -> np.ndarray:
         """The node values ``(*spec.shape, C)`` as numpy."""
         spec, cells = self.spec, self.cell_shape
-        rows = np.asarray(self.table).reshape(cells + (2 ** spec.ndim, self.channels))
+        rows = np.asarray(self.table).reshape(cells + (self.channels, 2 ** spec.ndim))
         padded = np.zeros(tuple(n + 1 for n in cells) + (self.channels,), np.float32)
         for j, corner in enumerate(_corners(spec.ndim)):
-            padded[tuple(slice(b, b + n) for b, n in zip(corner, cells))] = rows[..., j, :]
+            padded[tuple(slice(b, b + n) for b, n in zip(corner, cells))] = rows[..., j]
         return padded[tuple(slice(0, n) for n in spec.shape)]
-
-
-def _computed_once(table, outputs):
-    """Marks lookup results as computed once on array tables (a no-op inside kernels).
-
-    XLA's CPU fusion would otherwise re-derive the interpolation inside every fusion
-    that consumes it (each state component, the cost, the filter flag).
-    """
-    if isinstance(jax.typeof(table), jax.core.ShapedArray):
-        return jax.lax.optimization_barrier(outputs)
-    return outputs
 
 
 def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
@@ -331,13 +298,14 @@ def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ValueGrid:
-    """A value function ``V`` on a grid, for the safety filter.
+    """A value function ``V`` on a grid with its node gradient, for the safety filter.
 
-    ``V`` is the multilinear interpolant of the node values and ``grad V`` its exact
-    gradient (constant along each axis' direction within a cell's slab), so the
-    filter's ``u*_safe = argmax_u grad V . f`` maximises the rate of the very function
-    it thresholds. ``V > 0`` is safe. Queries outside the grid return
-    ``outside_value < 0`` (unsafe) with a zero gradient.
+    The field's channels are ``V`` and its central-difference gradient at the nodes, so
+    value and a smooth gradient come from one trilinear lookup of one row. (The
+    interpolant's own gradient, piecewise constant across cells, is not enough for
+    ``u*_safe``: adversarial runs through the filter then slide below ``V = 0`` under the
+    threshold of :func:`dualguard.filters.recommended_threshold`.) ``V > 0`` is safe.
+    Queries outside the grid return ``outside_value < 0`` (unsafe) with a zero gradient.
     """
 
     field: GridField
@@ -355,7 +323,8 @@ class ValueGrid:
             outside_value = min(float(values.min()), 0.0) - 1.0
         if not (math.isfinite(outside_value) and outside_value < 0):
             raise ValueError(f"outside_value must be finite and negative (unsafe), got {outside_value!r}")
-        return cls(GridField.from_channels(spec, values[..., None], (outside_value,)))
+        stacked = np.concatenate([values[..., None], node_gradient(spec, values)], -1)
+        return cls(GridField.from_channels(spec, stacked, (outside_value,) + (0.0,) * spec.ndim))
 
     @property
     def spec(self) -> GridSpec:
@@ -370,16 +339,17 @@ class ValueGrid:
         return self.field.node_values()[..., 0]
 
     def node_gradient(self) -> np.ndarray:
-        """Central-difference gradient at the nodes ``(*shape, ndim)`` (for error bounds)."""
-        return node_gradient(self.spec, self.values())
+        """The stored central-difference gradient at the nodes, ``(*shape, ndim)`` as numpy."""
+        return self.field.node_values()[..., 1:]
 
     def value_and_grad_parts(self, x: Sequence) -> tuple:
         """``(V, (dV/dx_0, ...))`` at ``x`` given as parts."""
-        return self.field.lookup_with_gradient_parts(x)
+        out = self.field.lookup_parts(x)
+        return out[0], tuple(out[1:])
 
     def value_parts(self, x: Sequence):
-        """``V`` at ``x`` given as parts."""
-        return self.field.lookup_parts(x)[0]
+        """``V`` at ``x`` given as parts (reads only the value channel)."""
+        return self.field.lookup_parts(x, channels=(0,))[0]
 
     def value(self, x) -> jax.Array:
         """``V`` at ``x (..., ndim)``; shape ``(...)``."""

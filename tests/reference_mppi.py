@@ -7,18 +7,14 @@ control and its own Shield repair with the analytic Jacobian of the Euler step.
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
 
 
-def interp(spec, values, x):
-    """Trilinear value and the gradient of the trilinear interpolant; ``values (nx, ny, nt)``.
-
-    The gradient differentiates the corner weights (not the nested lerps the library uses).
-    """
-    i0, frac = [], []
+def interp(spec, table, x):
+    """Trilinear value and node-gradient interpolation; ``table (nx, ny, nt, 4)``."""
+    pos, i0, frac = [], [], []
     for a in range(3):
         p = (x[a] - spec.lo[a]) / spec.spacing[a]
         n = spec.shape[a]
@@ -32,13 +28,13 @@ def interp(spec, values, x):
         i0.append(i)
         frac.append(p - i)
     out = np.zeros(4)
-    for bits in itertools.product((0, 1), repeat=3):
-        factors = [frac[a] if b else 1 - frac[a] for a, b in enumerate(bits)]
-        corner = values[i0[0] + bits[0], i0[1] + bits[1], (i0[2] + bits[2]) % spec.shape[2]]
-        out[0] += np.prod(factors) * corner
-        for a in range(3):
-            rest = np.prod([f for b, f in enumerate(factors) if b != a])
-            out[1 + a] += (1 if bits[a] else -1) * rest * corner / spec.spacing[a]
+    for bx in (0, 1):
+        for by in (0, 1):
+            for bt in (0, 1):
+                w = ((frac[0] if bx else 1 - frac[0]) * (frac[1] if by else 1 - frac[1])
+                     * (frac[2] if bt else 1 - frac[2]))
+                it = (i0[2] + bt) % spec.shape[2]
+                out += w * table[i0[0] + bx, i0[1] + by, it]
     return out
 
 
@@ -83,8 +79,8 @@ def plan(config, nominal, x0, noise, guard, task):
     """Algorithm 1 for the kinematic bicycle and a NavigationTask; returns a dict of results."""
     model = config.model
     spec = guard.spec
-    table = guard.values().astype(np.float64)
-    outside = guard.outside_value
+    table = guard.field.node_values().astype(np.float64)
+    outside = guard.field.outside[0]
     lo, hi = (np.asarray(b, np.float64) for b in model.control_bounds())
     k_samples, horizon, nu = noise.shape
     states = np.zeros((k_samples, horizon + 1, 3))

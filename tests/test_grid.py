@@ -27,33 +27,39 @@ def _scipy_reference(spec, channel_values, points):
     return RegularGridInterpolator(axes, closed)(wrapped)
 
 
-def test_value_matches_scipy_and_gradient_is_the_interpolants(grid):
+def test_value_and_gradient_match_scipy(grid):
     spec, values, vg = grid
     rng = np.random.default_rng(1)
     pts = np.stack([rng.uniform(-2, 2, 500), rng.uniform(-1, 1.5, 500), rng.uniform(-9, 9, 500)], -1)
     v, g = vg.value_and_grad(jnp.asarray(pts, jnp.float32))
+    table = vg.field.node_values()
     np.testing.assert_allclose(np.asarray(v), _scipy_reference(spec, values, pts), atol=2e-5)
-    # The gradient is the interpolant's own: central differences of scipy's interpolant
-    # over a step that stays inside the cell (points near a cell face are skipped).
     for a in range(3):
-        h = 1e-3 * spec.spacing[a]
-        pos = (pts[:, a] - spec.lo[a]) / spec.spacing[a]
-        inner = np.abs(pos - np.round(pos)) > 2e-3
-        step = np.zeros(3)
-        step[a] = h
-        numeric = (_scipy_reference(spec, values, pts + step) - _scipy_reference(spec, values, pts - step)) / (2 * h)
-        np.testing.assert_allclose(np.asarray(g[:, a])[inner], numeric[inner], rtol=1e-3, atol=2e-3)
+        np.testing.assert_allclose(np.asarray(g[:, a]), _scipy_reference(spec, table[..., 1 + a], pts), atol=2e-4)
 
 
 def test_cell_table_round_trips_node_values(grid):
     spec, values, vg = grid
     np.testing.assert_allclose(vg.values(), values, rtol=1e-6, atol=1e-6)
-    assert vg.field.table.shape == ((spec.shape[0] - 1) * (spec.shape[1] - 1) * spec.shape[2] * 8,)
+    cells = (spec.shape[0] - 1) * (spec.shape[1] - 1) * spec.shape[2]  # theta is periodic
+    assert vg.field.table.shape == (cells * 4 * 8,)
+
+
+def test_reading_some_channels_equals_reading_all(grid):
+    """A lookup of some channels gathers only their span of the row; same numbers."""
+    spec, _, vg = grid
+    rng = np.random.default_rng(3)
+    pts = [jnp.asarray(rng.uniform(lo, hi, 200), jnp.float32) for lo, hi in zip(spec.lo, spec.hi)]
+    every = vg.field.lookup_parts(pts)
+    for channels in [(0,), (2,), (1, 3), (3, 1)]:
+        some = vg.field.lookup_parts(pts, channels=channels)
+        for got, ch in zip(some, channels):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(every[ch]))
 
 
 def test_node_gradient_is_central_difference(grid):
     spec, values, vg = grid
-    g = vg.node_gradient()
+    g = vg.field.node_values()[..., 1:]
     i, j, k = 5, 7, 0  # k = 0 wraps around the periodic axis
     assert g[i, j, k, 0] == pytest.approx((values[i + 1, j, k] - values[i - 1, j, k]) / (2 * spec.spacing[0]), rel=1e-5)
     assert g[i, j, k, 2] == pytest.approx((values[i, j, 1] - values[i, j, -1]) / (2 * spec.spacing[2]), rel=1e-5)
@@ -79,14 +85,14 @@ def test_reference_table_path_equals_array_path(grid):
 
     def kernel(table_ref, pts_ref, out_ref):
         field = GridField(table_ref, vg.field.spec, vg.field.channels, vg.field.outside)
-        v, grad = field.lookup_with_gradient_parts([pts_ref[a, :] for a in range(3)])
-        for c, out in enumerate((v,) + grad):
-            out_ref[c, :] = out
+        out = field.lookup_parts([pts_ref[a, :] for a in range(3)])
+        for c in range(4):
+            out_ref[c, :] = out[c]
 
     got = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((4, 64), jnp.float32), interpret=True)(
         vg.field.table, pts)
-    v, grad = vg.value_and_grad_parts([pts[a] for a in range(3)])
-    np.testing.assert_allclose(np.asarray(got), np.asarray(jnp.stack((v,) + grad)), rtol=1e-6, atol=1e-6)
+    want = jnp.stack(vg.field.lookup_parts([pts[a] for a in range(3)]))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
 
 
 def test_two_dimensional_field_with_channels():

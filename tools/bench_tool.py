@@ -11,13 +11,15 @@ import jax.numpy as jnp
 import tyro
 
 from dualguard import controllers, mppi
-from tools.common import CommandError, device_description, dumps, summarize_ms, time_call
+from tools.common import CommandError, device_description, dumps, summarize_ms, time_interleaved
 
 
 @dataclasses.dataclass(frozen=True)
 class PlannerBench:
     """Planner latency per control step, measured after compilation, for every
-    (controller, K, H, backend). Prints one JSON object per line with --json."""
+    (controller, K, H, backend). The controllers of one (K, H, backend) are timed in
+    turn, call by call, so their ratios hold on a machine whose speed drifts. Prints one
+    JSON object per line with --json."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
@@ -34,7 +36,7 @@ class PlannerBench:
     backends: tuple[str, ...] = ()
     """Rollout backends to compare (default: scan, plus pallas on a GPU)."""
     repeats: int = 50
-    """Timed calls per configuration (after two warm-up calls)."""
+    """Timed calls per configuration (after two warm-up calls), interleaved across controllers."""
     record: bool = False
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
@@ -62,25 +64,29 @@ class PlannerBench:
         rows = []
         from tqdm.auto import tqdm
 
-        combos = [(b, h, k, n) for b in backends for h in self.horizons for k in self.samples for n in names]
-        for backend, h, k, name in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
-            cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
-                                                                 record=self.record))
-            state = mppi.init(cfg, jax.random.PRNGKey(0))
-            fn = jax.jit(mppi.plan, static_argnums=0)
-            stats = summarize_ms(time_call(lambda: jax.block_until_ready(fn(cfg, state, x0, guard, task)),
-                                           repeats=self.repeats))
-            row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "record": self.record,
-                   "cpu_cores": dev["cpu_count"],
-                   "platform": dev["backend"], "device": dev["device"], "task": self.task, **stats}
-            if self.inner_steps > 0:
-                chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
-                per_step = summarize_ms(time_call(lambda: jax.block_until_ready(chained(state)),
-                                                  repeats=max(3, self.repeats // 10)))
-                row["device_ms"] = per_step["median_ms"] / self.inner_steps
-            rows.append(row)
-            if self.json:
-                print(dumps(row), flush=True)
+        combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
+        for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
+            calls, chains = {}, {}
+            for name in names:
+                cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
+                                                                     record=self.record))
+                state = mppi.init(cfg, jax.random.PRNGKey(0))
+                fn = jax.jit(mppi.plan, static_argnums=0)
+                calls[name] = lambda fn=fn, cfg=cfg, state=state: jax.block_until_ready(fn(cfg, state, x0, guard, task))
+                if self.inner_steps > 0:
+                    chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
+                    chains[name] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
+            per_call = time_interleaved(calls, self.repeats)
+            per_chain = time_interleaved(chains, max(3, self.repeats // 10)) if chains else {}
+            for name in names:
+                row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "record": self.record,
+                       "cpu_cores": dev["cpu_count"], "platform": dev["backend"], "device": dev["device"],
+                       "task": self.task, **summarize_ms(per_call[name])}
+                if name in per_chain:
+                    row["device_ms"] = summarize_ms(per_chain[name])["median_ms"] / self.inner_steps
+                rows.append(row)
+                if self.json:
+                    print(dumps(row), flush=True)
         if not self.json:
             _print_planner(rows)
         return 0
@@ -100,13 +106,18 @@ def _pin_cores(n: int) -> None:
 
 
 def _chained_plans(cfg, guard, task, x0, steps: int):
-    """``steps`` planner calls in one jitted scan (the state carried), as in a closed loop."""
+    """``steps`` planner calls in one jitted scan (the state carried), as in a closed loop.
+
+    Each step keeps what :func:`sim.closed_loop.control_step` records of the plan (the
+    control, the output-filter flag and the fraction of filtered sample steps), so XLA
+    cannot drop work the closed loop pays for.
+    """
 
     @jax.jit
     def run(state):
         def body(st, _):
-            st, u, _ = mppi.plan(cfg, st, x0, guard, task)
-            return st, u
+            st, u, info = mppi.plan(cfg, st, x0, guard, task)
+            return st, (u, info.output_filtered, info.filter_fraction)
 
         return jax.lax.scan(body, state, None, length=steps)
 

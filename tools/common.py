@@ -84,6 +84,21 @@ def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[f
     return out
 
 
+def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Wall-clock seconds of each ``fn()`` (which must block), timed in turn round after
+    round, so a drift in the machine's speed reaches every variant alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    out = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[name].append(time.perf_counter() - t0)
+    return out
+
+
 def summarize_ms(seconds: Iterable[float]) -> dict:
     ms = np.asarray(list(seconds)) * 1e3
     return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),

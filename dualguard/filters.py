@@ -56,7 +56,8 @@ def shield_repair(model, guard: ValueGrid, x, u, dt: float, gamma: float, steps:
 
 def _band(guard: ValueGrid, band: float):
     """Gradients ``(n, ndim)`` of the ``n`` grid nodes with ``0 < V < band``, and their mask ``(*shape)``."""
-    values, grads = guard.values(), guard.node_gradient()
+    table = guard.field.node_values()
+    values, grads = table[..., 0], table[..., 1:]
     near = (values > 0) & (values < band)
     return grads[near], near
 

@@ -1,12 +1,12 @@
 """Regular grids and multilinear interpolation in JAX.
 
 A :class:`GridSpec` holds the static axes (lower corner, spacing, shape, which
-dimensions are periodic). A :class:`GridField` stores ``C`` channels in one flat,
-cell-major table (each cell's corners in one contiguous row), so a lookup reads one row
-per query; the same lookup code runs under ``vmap`` and inside the fused GPU kernel,
+dimensions are periodic). A :class:`GridField` stores ``C`` channels per node in one
+flat, node-interleaved table so a lookup gathers each corner's channels from adjacent
+memory; the same lookup code runs under ``vmap`` and inside the fused GPU kernel,
 where the table is a kernel reference. A :class:`ValueGrid` is a field whose channels
 are ``V`` and its node gradient (central differences), so value and gradient come from
-one trilinear lookup of one row.
+one trilinear lookup.
 
 A query outside a non-periodic axis returns the field's ``outside`` values: for a
 value function that is a negative number (unsafe) and a zero gradient, never NaN.
@@ -102,19 +102,8 @@ def _static(**kw):
 
 
 def _corners(ndim: int) -> list[tuple[int, ...]]:
-    """Cell corners in C order: ``(0, ..., 0), (0, ..., 1), ...`` (the last axis fastest)."""
+    """Cell corners in C order: ``(0, ..., 0), (0, ..., 1), ...``."""
     return list(itertools.product((0, 1), repeat=ndim))
-
-
-def multilinear(corners: Sequence, frac: Sequence):
-    """Multilinear interpolation of ``2^d`` corner values (C order) at cell fractions ``frac (d,)``.
-
-    Nested lerps along the last axis first: ``2^d - 1`` lerps, elementwise on arrays.
-    """
-    vals = list(corners)
-    for f in reversed(tuple(frac)):
-        vals = [lo + f * (hi - lo) for lo, hi in zip(vals[0::2], vals[1::2])]
-    return vals[0]
 
 
 @jax.tree_util.register_dataclass
@@ -132,23 +121,30 @@ class Cell:
     frac: tuple
     inside: jax.Array
 
+    def weights(self) -> list:
+        """Multilinear weights of the ``2^d`` corners, in :func:`_corners` order."""
+        out = []
+        for corner in _corners(len(self.frac)):
+            w = 1.0
+            for f, bit in zip(self.frac, corner):
+                w = w * (f if bit else 1.0 - f)
+            out.append(w)
+        return out
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class GridField:
     """``C`` channels on a :class:`GridSpec`, multilinearly interpolated.
 
-    The table is cell-major: row ``r`` (C order over :attr:`cell_shape`) holds, channel
-    after channel, the values at the ``2^d`` corners of cell ``r`` (C order). A lookup
-    then reads one contiguous span of one row per query: on a CPU one gather of the
-    requested channels' ``2^d`` values each (XLA pays per gathered element, and
-    contiguous rows miss the cache far less than the ``2^d`` strided nodes), in a kernel
-    ``2^d`` loads per channel from one or two cache lines. A periodic axis has as many
-    cells as nodes (the last cell wraps to node 0), so a lookup needs no wrap-around
-    arithmetic. The price is ``2^d`` copies of every node.
+    The table repeats the first node of each periodic axis after its last one, so the
+    two nodes of a cell are always adjacent in memory: on a CPU a lookup is one gather
+    of a ``2 x ... x 2 x C`` block per query, in a kernel it is ``2^d * C`` scalar loads
+    with no wrap-around arithmetic.
 
     Attributes:
-        table: ``(prod(cell_shape) * C * 2^d,)`` float32.
+        table: ``(prod(padded_shape) * C,)`` float32, C-order over the padded grid shape,
+            channels last.
         spec: the static axes.
         channels: ``C``.
         outside: per-channel values returned for queries outside a non-periodic axis.
@@ -160,14 +156,8 @@ class GridField:
     outside: tuple[float, ...] = _static(default=(0.0,))
 
     @property
-    def cell_shape(self) -> tuple[int, ...]:
-        """Cells per axis: ``n - 1`` on ordinary axes, ``n`` on periodic ones."""
-        return tuple(n if p else n - 1 for n, p in zip(self.spec.shape, self.spec.periodic))
-
-    @property
-    def row_width(self) -> int:
-        """Floats per cell row: ``C * 2^d``."""
-        return 2 ** self.spec.ndim * self.channels
+    def padded_shape(self) -> tuple[int, ...]:
+        return tuple(n + 1 if p else n for n, p in zip(self.spec.shape, self.spec.periodic))
 
     @classmethod
     def from_channels(cls, spec: GridSpec, values: np.ndarray, outside: Sequence[float]) -> "GridField":
@@ -183,14 +173,38 @@ class GridField:
         if len(outside) != channels:
             raise ValueError(f"outside needs {channels} values, got {len(outside)}")
         pad = [(0, 1) if p else (0, 0) for p in spec.periodic] + [(0, 0)]
-        padded = np.pad(values.astype(np.float32), pad, mode="wrap")
-        field = cls(jnp.zeros((0,), jnp.float32), spec, channels, outside)
-        cells = field.cell_shape
-        rows = np.stack([padded[tuple(slice(b, b + n) for b, n in zip(corner, cells))]
-                         for corner in _corners(spec.ndim)], axis=-1)
-        return cls(jnp.asarray(rows.reshape(-1)), spec, channels, outside)
+        padded = np.pad(values, pad, mode="wrap")
+        table = jnp.asarray(padded.reshape(-1), dtype=jnp.float32)
+        return cls(table, spec, channels, outside)
 
-    def locate(self, x: Sequence) -> Cell:
+    def lookup_parts(self, x: Sequence, channels: Sequence[int] | None = None) -> tuple:
+        """Interpolates channels at ``x`` given as ``ndim`` arrays of one shape.
+
+        Works with ``self.table`` a JAX array or a Pallas reference (any object that
+        supports ``table[int_array]``): on a reference every corner channel is a scalar
+        load, on an array one gather per query fetches the whole cell.
+
+        Args:
+            x: ``ndim`` coordinate arrays (or scalars) of one shape.
+            channels: which channels to read (default all).
+
+        Returns:
+            one array of the query shape per requested channel.
+        """
+        wanted = tuple(range(self.channels)) if channels is None else tuple(channels)
+        cell = self.locate(x)
+        if isinstance(jax.typeof(self.table), jax.core.ShapedArray):
+            return self.combine(cell, self.gather(cell), wanted)
+        c = self.channels
+        strides = [int(v) * c for v in np.cumprod((1,) + self.padded_shape[::-1])[::-1][1:]]
+        base = sum(i * st for i, st in zip(cell.index, strides))
+        acc = [0.0] * len(wanted)
+        for corner, w in zip(_corners(self.spec.ndim), cell.weights()):
+            offset = sum(bit * st for bit, st in zip(corner, strides))
+            acc = [a + w * self.table[base + (offset + ch)] for a, ch in zip(acc, wanted)]
+        return tuple(jnp.where(cell.inside, acc[j], self.outside[ch]) for j, ch in enumerate(wanted))
+
+    def locate(self, x: Sequence) -> "Cell":
         """The cell holding each query point: lower-corner indices, fractions, inside flag."""
         spec = self.spec
         lo_idx, frac, inside = [], [], None
@@ -211,55 +225,35 @@ class GridField:
             lo_idx.append(i0.astype(jnp.int32))
         return Cell(tuple(lo_idx), tuple(frac), inside)
 
-    def row_index(self, cell: Cell):
-        """The table row of each query's cell (int32, the query shape)."""
-        cells = self.cell_shape
-        row = cell.index[0]
-        for a in range(1, self.spec.ndim):
-            row = row * cells[a] + cell.index[a]
-        return row
+    def gather(self, cell: "Cell") -> jax.Array:
+        """The cell's ``2^d`` corner rows of all channels, ``(..., 2^d, C)`` (array tables).
 
-    def corner_values(self, cell: Cell, channels: Sequence[int]) -> list:
-        """``[channel][corner]`` arrays of the query shape, for the requested channels.
-
-        Works with ``self.table`` a JAX array (one gather per query of the contiguous
-        span of the row that holds the requested channels, or of the whole row if it
-        fits one 64-byte cache line) or a Pallas reference (any object that supports
-        ``table[int_array]``: one load per corner and channel).
+        One gather op per query batch: XLA on the CPU pays per gather op and per fused
+        consumer, not per byte, so whole cells beat one gather per corner and channel.
         """
-        row = self.row_index(cell)
-        n_corners = 2 ** self.spec.ndim
-        if isinstance(jax.typeof(self.table), jax.core.ShapedArray):
-            # A row within one cache line is read whole: it costs the same, and lookups of
-            # different channels at the same points then share one gather.
-            whole = self.row_width * 4 <= 64
-            first, last = (0, self.channels - 1) if whole else (min(channels), max(channels))
-            span = (last - first + 1) * n_corners
-            start = jnp.stack([row.reshape(-1), jnp.full(row.size, first * n_corners, jnp.int32)], -1)
-            rows = jax.lax.gather(
-                self.table.reshape(-1, self.row_width), start,
-                jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0, 1)),
-                slice_sizes=(1, span), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
-            ).reshape(jnp.shape(row) + (last - first + 1, n_corners))
-            return [[rows[..., ch - first, j] for j in range(n_corners)] for ch in channels]
-        base = row * self.row_width
-        return [[self.table[base + (ch * n_corners + j)] for j in range(n_corners)] for ch in channels]
+        ndim, c = self.spec.ndim, self.channels
+        table = self.table.reshape(self.padded_shape + (c,))
+        idx = jnp.stack(jnp.broadcast_arrays(*cell.index), -1)
+        batch = idx.shape[:-1]
+        flat_idx = idx.reshape(-1, ndim)
+        zero = jnp.zeros((flat_idx.shape[0], 1), jnp.int32)
+        blocks = jax.lax.gather(
+            table,
+            jnp.concatenate([flat_idx, zero], -1),
+            jax.lax.GatherDimensionNumbers(offset_dims=tuple(range(1, ndim + 2)), collapsed_slice_dims=(),
+                                           start_index_map=tuple(range(ndim + 1))),
+            slice_sizes=(2,) * ndim + (c,),
+            mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        )
+        return blocks.reshape(batch + (2 ** ndim, c))
 
-    def lookup_parts(self, x: Sequence, channels: Sequence[int] | None = None) -> tuple:
-        """Interpolates channels at ``x`` given as ``ndim`` arrays of one shape.
-
-        Args:
-            x: ``ndim`` coordinate arrays (or scalars) of one shape.
-            channels: which channels to read (default all).
-
-        Returns:
-            one array of the query shape per requested channel.
-        """
+    def combine(self, cell: "Cell", blocks: jax.Array, channels: Sequence[int] | None = None) -> tuple:
+        """Interpolates from gathered ``blocks (..., 2^d, C)``; same result as :meth:`lookup_parts`."""
         wanted = tuple(range(self.channels)) if channels is None else tuple(channels)
-        cell = self.locate(x)
-        corners = self.corner_values(cell, wanted)
-        return tuple(jnp.where(cell.inside, multilinear(corners[j], cell.frac), self.outside[ch])
-                     for j, ch in enumerate(wanted))
+        acc = [0.0] * len(wanted)
+        for j, w in enumerate(cell.weights()):
+            acc = [a + w * blocks[..., j, ch] for a, ch in zip(acc, wanted)]
+        return tuple(jnp.where(cell.inside, acc[k], self.outside[ch]) for k, ch in enumerate(wanted))
 
     def lookup(self, x) -> jax.Array:
         """Interpolates at ``x (..., ndim)``; returns ``(..., C)``."""
@@ -269,13 +263,9 @@ class GridField:
         return jnp.stack(self.lookup_parts([x[..., a] for a in range(self.spec.ndim)]), -1)
 
     def node_values(self) -> np.ndarray:
-        """The node values ``(*spec.shape, C)`` as numpy."""
-        spec, cells = self.spec, self.cell_shape
-        rows = np.asarray(self.table).reshape(cells + (self.channels, 2 ** spec.ndim))
-        padded = np.zeros(tuple(n + 1 for n in cells) + (self.channels,), np.float32)
-        for j, corner in enumerate(_corners(spec.ndim)):
-            padded[tuple(slice(b, b + n) for b, n in zip(corner, cells))] = rows[..., j]
-        return padded[tuple(slice(0, n) for n in spec.shape)]
+        """The node values ``(*spec.shape, C)`` as numpy (without the periodic padding)."""
+        full = np.asarray(self.table).reshape(self.padded_shape + (self.channels,))
+        return full[tuple(slice(0, n) for n in self.spec.shape)]
 
 
 def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
@@ -300,12 +290,8 @@ def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
 class ValueGrid:
     """A value function ``V`` on a grid with its node gradient, for the safety filter.
 
-    The field's channels are ``V`` and its central-difference gradient at the nodes, so
-    value and a smooth gradient come from one trilinear lookup of one row. (The
-    interpolant's own gradient, piecewise constant across cells, is not enough for
-    ``u*_safe``: adversarial runs through the filter then slide below ``V = 0`` under the
-    threshold of :func:`dualguard.filters.recommended_threshold`.) ``V > 0`` is safe.
-    Queries outside the grid return ``outside_value < 0`` (unsafe) with a zero gradient.
+    ``V > 0`` is safe. Queries outside the grid return ``outside_value < 0`` (unsafe)
+    with a zero gradient.
     """
 
     field: GridField
@@ -330,17 +316,9 @@ class ValueGrid:
     def spec(self) -> GridSpec:
         return self.field.spec
 
-    @property
-    def outside_value(self) -> float:
-        return self.field.outside[0]
-
     def values(self) -> np.ndarray:
         """Node values ``(*shape)`` as numpy."""
         return self.field.node_values()[..., 0]
-
-    def node_gradient(self) -> np.ndarray:
-        """The stored central-difference gradient at the nodes, ``(*shape, ndim)`` as numpy."""
-        return self.field.node_values()[..., 1:]
 
     def value_and_grad_parts(self, x: Sequence) -> tuple:
         """``(V, (dV/dx_0, ...))`` at ``x`` given as parts."""
@@ -353,17 +331,10 @@ class ValueGrid:
 
     def value(self, x) -> jax.Array:
         """``V`` at ``x (..., ndim)``; shape ``(...)``."""
-        x = self._points(x)
+        x = jnp.asarray(x, jnp.float32)
         return self.value_parts([x[..., a] for a in range(self.spec.ndim)])
 
     def value_and_grad(self, x) -> tuple[jax.Array, jax.Array]:
         """``V (...)`` and ``grad V (..., ndim)`` at ``x (..., ndim)``."""
-        x = self._points(x)
-        v, grad = self.value_and_grad_parts([x[..., a] for a in range(self.spec.ndim)])
-        return v, jnp.stack(grad, -1)
-
-    def _points(self, x):
-        x = jnp.asarray(x, jnp.float32)
-        if x.shape[-1] != self.spec.ndim:
-            raise ValueError(f"query points have last axis {x.shape[-1]}, grid has {self.spec.ndim} dims")
-        return x
+        out = self.field.lookup(x)
+        return out[..., 0], out[..., 1:]

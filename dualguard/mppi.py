@@ -245,39 +245,6 @@ def sample_noise(config: MPPIConfig, key: jax.Array) -> jax.Array:
     return jax.random.normal(key, (config.samples, config.horizon, config.model.nu), jnp.float32) * std
 
 
-def filter_decision(config: MPPIConfig, guard: ValueGrid | None, x, switches: Switches | None = None):
-    """Whether the sample filter acts at state ``x`` and the control it would apply (on parts).
-
-    Args:
-        x: ``nx`` arrays ``(B,)`` (or scalars).
-        switches: traced switches (default: the config's).
-
-    Returns:
-        ``(filtered (B,) bool, u*_safe parts)``; without ``filter_samples``, ``(False, None)``.
-    """
-    if not config.filter_samples:
-        return jnp.zeros_like(x[0], dtype=bool), None
-    v, grad = guard.value_and_grad_parts(x)
-    filtered = v <= config.filter_threshold
-    if switches is not None:
-        filtered = filtered & (switches.filter_samples[0] > 0)
-    return filtered, config.model.safe_control_parts(x, grad)
-
-
-def apply_decision(config: MPPIConfig, filtered, u_safe, nominal_t, noise_t):
-    """The control a sample applies: the clipped perturbed nominal, or ``u*_safe`` where filtered.
-
-    Args:
-        nominal_t: ``nu`` scalars; noise_t: ``nu`` arrays ``(B,)``; ``filtered``, ``u_safe``
-            from :func:`filter_decision`.
-    """
-    lo, hi = config.model.control_bounds()
-    u = tuple(jnp.clip(nominal_t[i] + noise_t[i], float(lo[i]), float(hi[i])) for i in range(config.model.nu))
-    if u_safe is None:
-        return u
-    return tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u))
-
-
 def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, noise_t,
                     switches: Switches | None = None):
     """The control a sample applies at state ``x``: clipped, then filtered (on parts).
@@ -290,8 +257,17 @@ def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, n
     Returns:
         ``(u parts, filtered (B,) bool)``.
     """
-    filtered, u_safe = filter_decision(config, guard, x, switches)
-    return apply_decision(config, filtered, u_safe, nominal_t, noise_t), filtered
+    model = config.model
+    lo, hi = model.control_bounds()
+    u = tuple(jnp.clip(nominal_t[i] + noise_t[i], float(lo[i]), float(hi[i])) for i in range(model.nu))
+    if not config.filter_samples:
+        return u, jnp.zeros_like(noise_t[0], dtype=bool)
+    v, grad = guard.value_and_grad_parts(x)
+    filtered = v <= config.filter_threshold
+    if switches is not None:
+        filtered = filtered & (switches.filter_samples[0] > 0)
+    u_safe = model.safe_control_parts(x, grad)
+    return tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u)), filtered
 
 
 def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None):
@@ -340,12 +316,11 @@ def arrival_cost(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v
 def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: Switches | None = None) -> Rollouts:
     """Sample rollouts as a ``lax.scan`` over the horizon on ``(K,)`` vectors.
 
-    The loop is software-pipelined: iteration ``t`` applies the filter decision carried
-    in from the previous iteration, steps, and decides at the new state. XLA's CPU
-    fusion materialises a loop carry once, where an intermediate inside the iteration
-    is re-derived by every fusion that consumes it: the value lookup behind the
-    decision would otherwise be recomputed for each state component, the stored
-    controls, the cost and the filter count.
+    The loop is software-pipelined: iteration ``t`` steps with the control ``u_t``
+    carried in from the previous iteration and computes ``u_{t+1}``. A loop carry is
+    computed once, where an intermediate inside the iteration would be re-derived by
+    every fusion that consumes it (XLA's CPU fusion): the filter's lookup feeds three
+    state components, the stored controls and the cost, so this is about 2x faster.
 
     Args:
         x0: ``(nx,)`` start state; nominal: ``(H, nu)``; noise: ``(K, H, nu)``.
@@ -355,21 +330,25 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
     nu = model.nu
     x = tuple(jnp.broadcast_to(x0[i], (k,)) for i in range(model.nx))
     v0 = _initial_value(config, guard, x, switches)
-    filtered0, safe0 = filter_decision(config, guard, x, switches)
+    u0, filtered0 = sampled_control(config, guard, x, tuple(nominal[0, i] for i in range(nu)),
+                                    tuple(noise[:, 0, i] for i in range(nu)), switches)
+    # Inputs of iteration t are those of step t + 1 (the last iteration's are unused).
+    next_nominal = jnp.concatenate([nominal[1:], nominal[-1:]], 0)
+    next_noise = jnp.concatenate([noise[:, 1:], noise[:, -1:]], 1)
 
     def body(carry, inputs):
-        x, filtered, u_safe, v, total, count = carry
+        x, u, filtered, v, total, count = carry
         nominal_t, noise_t = inputs
-        u = apply_decision(config, filtered, u_safe, tuple(nominal_t[i] for i in range(nu)),
-                           tuple(noise_t[:, i] for i in range(nu)))
         x_next, v_next, cost = advance(config, guard, task, x, u, v, switches)
-        filtered_next, safe_next = filter_decision(config, guard, x_next, switches)
+        u_next, filtered_next = sampled_control(config, guard, x_next, tuple(nominal_t[i] for i in range(nu)),
+                                                tuple(noise_t[:, i] for i in range(nu)), switches)
         out = (jnp.stack(x_next, -1) if config.record else None, jnp.stack(u, -1),
                filtered if config.record else None)
-        return (x_next, filtered_next, safe_next, v_next, total + cost, count + filtered), out
+        return (x_next, u_next, filtered_next, v_next, total + cost, count + filtered), out
 
-    init = (x, filtered0, safe0, v0, jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.int32))
-    (x, _, _, _, total, count), (xs, us, filtered) = jax.lax.scan(body, init, (nominal, jnp.swapaxes(noise, 0, 1)))
+    init = (x, u0, filtered0, v0, jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.int32))
+    (x, _, _, _, total, count), (xs, us, filtered) = jax.lax.scan(
+        body, init, (next_nominal, jnp.swapaxes(next_noise, 0, 1)))
     total = total + task.terminal_cost(x)
     if not config.record:
         return Rollouts(None, jnp.swapaxes(us, 0, 1), total, None, count)

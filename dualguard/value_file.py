@@ -58,7 +58,7 @@ def save_value_file(path, grid: ValueGrid, recipe: dict, info: dict | None = Non
         buf,
         values=values,
         spec=np.array(json.dumps(grid.spec.to_dict())),
-        outside_value=np.float64(grid.outside_value),
+        outside_value=np.float64(grid.field.outside[0]),
         recipe=np.array(canonical_json(recipe)),
         info=np.array(json.dumps(info or {}, sort_keys=True, default=float)),
         fingerprint=np.array(fp),

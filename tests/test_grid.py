@@ -38,25 +38,6 @@ def test_value_and_gradient_match_scipy(grid):
         np.testing.assert_allclose(np.asarray(g[:, a]), _scipy_reference(spec, table[..., 1 + a], pts), atol=2e-4)
 
 
-def test_cell_table_round_trips_node_values(grid):
-    spec, values, vg = grid
-    np.testing.assert_allclose(vg.values(), values, rtol=1e-6, atol=1e-6)
-    cells = (spec.shape[0] - 1) * (spec.shape[1] - 1) * spec.shape[2]  # theta is periodic
-    assert vg.field.table.shape == (cells * 4 * 8,)
-
-
-def test_reading_some_channels_equals_reading_all(grid):
-    """A lookup of some channels gathers only their span of the row; same numbers."""
-    spec, _, vg = grid
-    rng = np.random.default_rng(3)
-    pts = [jnp.asarray(rng.uniform(lo, hi, 200), jnp.float32) for lo, hi in zip(spec.lo, spec.hi)]
-    every = vg.field.lookup_parts(pts)
-    for channels in [(0,), (2,), (1, 3), (3, 1)]:
-        some = vg.field.lookup_parts(pts, channels=channels)
-        for got, ch in zip(some, channels):
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(every[ch]))
-
-
 def test_node_gradient_is_central_difference(grid):
     spec, values, vg = grid
     g = vg.field.node_values()[..., 1:]

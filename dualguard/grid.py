@@ -290,8 +290,12 @@ def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
 class ValueGrid:
     """A value function ``V`` on a grid with its node gradient, for the safety filter.
 
-    ``V > 0`` is safe. Queries outside the grid return ``outside_value < 0`` (unsafe)
-    with a zero gradient.
+    The gradient is the trilinear interpolation of central differences at the nodes, not
+    the interpolant's own piecewise-constant gradient: ``u*_safe`` read from the latter
+    lets adversarial filtered runs slide below ``V = 0`` at the threshold of
+    :func:`dualguard.filters.recommended_threshold` (docs/benchmarks.md, "Grid layouts
+    tried and not shipped"). ``V > 0`` is safe. Queries outside the grid return
+    ``outside_value < 0`` (unsafe) with a zero gradient.
     """
 
     field: GridField

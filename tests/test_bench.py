@@ -43,3 +43,16 @@ def test_bench_sim_json(cache, capsys):
     (row,) = _rows(capsys)
     assert row["cars"] == 2 and row["planner"] == "none" and row["devices"] == 1
     assert row["car_seconds_per_second"] == pytest.approx(2 * 2 * 0.02 / row["seconds"])
+
+
+def test_variants_are_timed_in_turn():
+    """Round-robin timing: every round calls each variant once, so a drift in machine speed
+    reaches all of them (timing one variant after another would not)."""
+    from tools.common import time_interleaved
+
+    calls = []
+    seconds = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3,
+                               warmup=1)
+    assert calls == ["a", "b"] + ["a", "b"] * 3
+    assert {k: len(v) for k, v in seconds.items()} == {"a": 3, "b": 3}
+    assert all(t >= 0 for v in seconds.values() for t in v)

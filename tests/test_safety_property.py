@@ -84,7 +84,7 @@ def test_threshold_is_meaningful(world):
     assert 0.02 < threshold < 0.5 * float(guard.values().max())
 
 
-def _batch(guard, n, seed):
+def _batch(n, seed):
     """``n`` random starts above a threshold of 0 with random and bang-bang nominal controls."""
     rng = np.random.default_rng(seed)
     starts = np.stack([rng.uniform(-1.8, 1.8, n), rng.uniform(-1.8, 1.8, n), rng.uniform(-math.pi, math.pi, n)], -1)
@@ -98,7 +98,7 @@ def _batch(guard, n, seed):
 def test_many_adversarial_rollouts_stay_out(world):
     """2000 adversarial rollouts from every start above the recommended threshold."""
     guard, threshold, _, _, batch_min = world
-    starts, nominal, noise = _batch(guard, 2000, seed=7)
+    starts, nominal, noise = _batch(2000, seed=7)
     above = np.asarray(jax.vmap(guard.value)(starts)) > threshold
     assert above.sum() > 1000
     lowest = np.asarray(batch_min(starts, nominal, noise, True, threshold))[above]
@@ -109,7 +109,7 @@ def test_one_step_bound_alone_is_not_enough(world):
     """Without the grid-error term the same check fails: the term is needed, not padding."""
     guard, _, model, _, batch_min = world
     one_step = DT * filters.max_value_rate(guard, model)
-    starts, nominal, noise = _batch(guard, 2000, seed=7)
+    starts, nominal, noise = _batch(2000, seed=7)
     above = np.asarray(jax.vmap(guard.value)(starts)) > one_step
     lowest = np.asarray(batch_min(starts, nominal, noise, True, one_step))[above]
     assert lowest.min() < 0.0

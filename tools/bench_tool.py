@@ -77,7 +77,7 @@ class PlannerBench:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
                     chains[name] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
             per_call = time_interleaved(calls, self.repeats)
-            per_chain = time_interleaved(chains, max(3, self.repeats // 10)) if chains else {}
+            per_chain = time_interleaved(chains, max(3, self.repeats // 10))
             for name in names:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "record": self.record,
                        "cpu_cores": dev["cpu_count"], "platform": dev["backend"], "device": dev["device"],

@@ -74,14 +74,7 @@ def _cpu_count() -> int:
 
 def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[float]:
     """Wall-clock seconds of ``fn()`` (which must block until its result is ready)."""
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
+    return time_interleaved({"": fn}, repeats, warmup)[""]
 
 
 def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2) -> dict[str, list[float]]:

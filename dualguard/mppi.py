@@ -59,7 +59,11 @@ class MPPIConfig:
         initial_control: ``(nu,)`` warm-start control (default: the box centre).
         backend: rollout implementation: ``auto`` (Pallas on GPU, scan elsewhere),
             ``scan``, ``pallas`` or ``pallas_interpret`` (the kernel on CPU, for tests).
-        block: samples per Pallas program.
+        block: samples per Pallas program (one per thread; 32 is one warp). A
+            DualGuard step issues 32 scattered loads per sample, and a streaming
+            multiprocessor's load unit is what limits it, so programs of one warp,
+            spread over more multiprocessors, are faster than wider ones while the GPU
+            has multiprocessors to spare (docs/benchmarks.md, "Samples per program").
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).
@@ -83,7 +87,7 @@ class MPPIConfig:
     repair_rate: float = 0.1
     initial_control: tuple[float, ...] | None = None
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
-    block: int = 128
+    block: int = 32
     record: bool = True
     name: str = "custom"
 

@@ -17,9 +17,9 @@ from tools.common import CommandError, device_description, dumps, summarize_ms, 
 @dataclasses.dataclass(frozen=True)
 class PlannerBench:
     """Planner latency per control step, measured after compilation, for every
-    (controller, K, H, backend). The controllers of one (K, H, backend) are timed in
-    turn, call by call, so their ratios hold on a machine whose speed drifts. Prints one
-    JSON object per line with --json."""
+    (controller, K, H, backend, block). The controllers (and blocks) of one
+    (K, H, backend) are timed in turn, call by call, so their ratios hold on a machine
+    whose speed drifts. Prints one JSON object per line with --json."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
@@ -35,6 +35,9 @@ class PlannerBench:
     """H values."""
     backends: tuple[str, ...] = ()
     """Rollout backends to compare (default: scan, plus pallas on a GPU)."""
+    blocks: tuple[int, ...] = ()
+    """Samples per Pallas program to compare on the pallas backends (default: the
+    planner's own, 32); the scan backend ignores it."""
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers."""
     record: bool = False
@@ -59,6 +62,9 @@ class PlannerBench:
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
+        for b in self.blocks:
+            if b < 1 or b & (b - 1):
+                raise CommandError(f"--blocks takes powers of two, got {b}")
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
         dev = device_description()
         rows = []
@@ -66,24 +72,27 @@ class PlannerBench:
 
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
+            blocks = (self.blocks or (base.block,)) if backend.startswith("pallas") else (base.block,)
+            variants = [(name, block) for block in blocks for name in names]
             calls, chains = {}, {}
-            for name in names:
+            for name, block in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
-                                                                     record=self.record))
+                                                                     block=block, record=self.record))
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 fn = jax.jit(mppi.plan, static_argnums=0)
-                calls[name] = lambda fn=fn, cfg=cfg, state=state: jax.block_until_ready(fn(cfg, state, x0, guard, task))
+                calls[name, block] = lambda fn=fn, cfg=cfg, state=state: jax.block_until_ready(
+                    fn(cfg, state, x0, guard, task))
                 if self.inner_steps > 0:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
-                    chains[name] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
+                    chains[name, block] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
             per_call = time_interleaved(calls, self.repeats)
             per_chain = time_interleaved(chains, max(3, self.repeats // 10))
-            for name in names:
-                row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "record": self.record,
-                       "cpu_cores": dev["cpu_count"], "platform": dev["backend"], "device": dev["device"],
-                       "task": self.task, **summarize_ms(per_call[name])}
-                if name in per_chain:
-                    row["device_ms"] = summarize_ms(per_chain[name])["median_ms"] / self.inner_steps
+            for name, block in variants:
+                row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "block": block,
+                       "record": self.record, "cpu_cores": dev["cpu_count"], "platform": dev["backend"],
+                       "device": dev["device"], "task": self.task, **summarize_ms(per_call[name, block])}
+                if (name, block) in per_chain:
+                    row["device_ms"] = summarize_ms(per_chain[name, block])["median_ms"] / self.inner_steps
                 rows.append(row)
                 if self.json:
                     print(dumps(row), flush=True)
@@ -147,8 +156,9 @@ def _planner_setup(task_name: str, track: str, resolution: float = 0.05, heading
 def _print_planner(rows):
     from tools.common import print_table
 
-    print_table(["controller", "K", "H", "backend", "median ms", "p90 ms", "in-loop ms"],
-                [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], f"{r['median_ms']:.3f}",
+    print_table(["controller", "K", "H", "backend", "block", "median ms", "p90 ms", "in-loop ms"],
+                [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"]),
+                  f"{r['median_ms']:.3f}",
                   f"{r['p90_ms']:.3f}", f"{r.get('device_ms', float('nan')):.3f}"] for r in rows])
 
 

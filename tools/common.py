@@ -9,7 +9,7 @@ import platform
 import statistics
 import sys
 import time
-from typing import Callable, Iterable
+from typing import Callable, Hashable, Iterable
 
 import numpy as np
 
@@ -77,7 +77,8 @@ def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[f
     return time_interleaved({"": fn}, repeats, warmup)[""]
 
 
-def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2) -> dict[str, list[float]]:
+def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
+                     warmup: int = 2) -> dict[Hashable, list[float]]:
     """Wall-clock seconds of each ``fn()`` (which must block), timed in turn round after
     round, so a drift in the machine's speed reaches every variant alike."""
     for fn in fns.values():

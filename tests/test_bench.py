@@ -31,13 +31,13 @@ def test_bench_planner_json(cache, capsys):
 
 def test_bench_planner_compares_blocks_on_the_kernel(cache, capsys):
     """--blocks gives one row per samples-per-program on a Pallas backend, and the scan
-    backend (which has no programs) one row at the planner's own block."""
+    backend (which has no programs) one row, with no block."""
     assert main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                  "--controllers", "dualguard", "--samples", "16", "--horizons", "2", "--repeats", "1",
                  "--inner-steps", "0", "--backends", "scan", "pallas_interpret", "--blocks", "8", "16"]) == 0
     rows = _rows(capsys)
-    assert sorted((r["backend"], r["block"]) for r in rows) == [
-        ("pallas_interpret", 8), ("pallas_interpret", 16), ("scan", 32)]
+    assert sorted((r["backend"], r["block"] or 0) for r in rows) == [
+        ("pallas_interpret", 8), ("pallas_interpret", 16), ("scan", 0)]
     assert main(["bench", "planner", "--json", "--blocks", "24"]) == 2
     assert "--blocks takes powers of two, got 24" in capsys.readouterr().err
 

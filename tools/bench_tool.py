@@ -37,7 +37,7 @@ class PlannerBench:
     """Rollout backends to compare (default: scan, plus pallas on a GPU)."""
     blocks: tuple[int, ...] = ()
     """Samples per Pallas program to compare on the pallas backends (default: the
-    planner's own, 32); the scan backend ignores it."""
+    planner's own, 32); the scan backend has no programs (its rows say block null)."""
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers."""
     record: bool = False
@@ -88,7 +88,8 @@ class PlannerBench:
             per_call = time_interleaved(calls, self.repeats)
             per_chain = time_interleaved(chains, max(3, self.repeats // 10))
             for name, block in variants:
-                row = {"controller": name, "samples": k, "horizon": h, "backend": backend, "block": block,
+                row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
+                       "block": block if backend.startswith("pallas") else None,
                        "record": self.record, "cpu_cores": dev["cpu_count"], "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, **summarize_ms(per_call[name, block])}
                 if (name, block) in per_chain:
@@ -157,7 +158,7 @@ def _print_planner(rows):
     from tools.common import print_table
 
     print_table(["controller", "K", "H", "backend", "block", "median ms", "p90 ms", "in-loop ms"],
-                [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"]),
+                [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"] or "-"),
                   f"{r['median_ms']:.3f}",
                   f"{r['p90_ms']:.3f}", f"{r.get('device_ms', float('nan')):.3f}"] for r in rows])
 

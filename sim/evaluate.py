@@ -21,6 +21,7 @@ import numpy as np
 
 from dualguard import controllers, filters, mppi, racing
 from sim import closed_loop, env as env_lib, events, randomize
+from sim.timing import plan_latency
 
 TABLE_FIELDS = ("episodes", "failures", "failure_rate", "rel_cost", "rel_cost_se", "comp_time_ms", "speed_mps",
                 "lap_time_s", "laps", "interventions", "min_value", "max_mismatch_mps")
@@ -139,22 +140,6 @@ def _groups(names) -> list[tuple[str, ...]]:
     for name in names:
         groups.setdefault(controllers.CONTROLLERS[name]["filter_samples"], []).append(name)
     return [tuple(g) for g in groups.values()]
-
-
-def plan_latency(config: mppi.MPPIConfig, guard, task, x0, repeats: int) -> dict:
-    """Median and p90 wall time (ms) of one jitted planner call for one car, after compilation."""
-    import time
-
-    state = mppi.init(config, jax.random.PRNGKey(0))
-    fn = jax.jit(mppi.plan, static_argnums=0)
-    jax.block_until_ready(fn(config, state, x0, guard, task))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(config, state, x0, guard, task))
-        times.append(time.perf_counter() - t0)
-    ms = np.asarray(times) * 1e3
-    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90))}
 
 
 def _details(names, n, final, records, env) -> dict:

@@ -61,7 +61,7 @@ def test_bench_sim_json(cache, capsys):
 def test_variants_are_timed_in_turn():
     """Round-robin timing: every round calls each variant once, so a drift in machine speed
     reaches all of them (timing one variant after another would not)."""
-    from tools.common import time_interleaved
+    from sim.timing import time_interleaved
 
     calls = []
     seconds = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3,

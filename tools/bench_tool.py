@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import tyro
 
 from dualguard import controllers, mppi
-from tools.common import CommandError, device_description, dumps, summarize_ms, time_interleaved
+from sim.timing import summarize_ms, time_interleaved
+from tools.common import CommandError, device_description, dumps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +73,8 @@ class PlannerBench:
 
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
-            blocks = (self.blocks or (base.block,)) if backend.startswith("pallas") else (base.block,)
+            kernel = backend.startswith("pallas")
+            blocks = (self.blocks or (base.block,)) if kernel else (base.block,)
             variants = [(name, block) for block in blocks for name in names]
             calls, chains = {}, {}
             for name, block in variants:
@@ -89,7 +91,7 @@ class PlannerBench:
             per_chain = time_interleaved(chains, max(3, self.repeats // 10))
             for name, block in variants:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
-                       "block": block if backend.startswith("pallas") else None,
+                       "block": block if kernel else None,
                        "record": self.record, "cpu_cores": dev["cpu_count"], "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, **summarize_ms(per_call[name, block])}
                 if (name, block) in per_chain:

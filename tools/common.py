@@ -8,8 +8,7 @@ import pathlib
 import platform
 import statistics
 import sys
-import time
-from typing import Callable, Hashable, Iterable
+from typing import Iterable
 
 import numpy as np
 
@@ -70,33 +69,6 @@ def _cpu_count() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:
         return os.cpu_count() or 1
-
-
-def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[float]:
-    """Wall-clock seconds of ``fn()`` (which must block until its result is ready)."""
-    return time_interleaved({"": fn}, repeats, warmup)[""]
-
-
-def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
-                     warmup: int = 2) -> dict[Hashable, list[float]]:
-    """Wall-clock seconds of each ``fn()`` (which must block), timed in turn round after
-    round, so a drift in the machine's speed reaches every variant alike."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    out = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t0)
-    return out
-
-
-def summarize_ms(seconds: Iterable[float]) -> dict:
-    ms = np.asarray(list(seconds)) * 1e3
-    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),
-            "min_ms": float(np.min(ms)), "repeats": int(ms.size)}
 
 
 def mean_se(values: Iterable[float]) -> tuple[float, float]:

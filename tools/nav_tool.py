@@ -7,7 +7,6 @@ import pathlib
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dualguard import controllers, filters, mppi, nav
@@ -16,8 +15,9 @@ from dualguard.grid import ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid
+from sim.timing import plan_latency
 from tools.common import (CommandError, device_description, dumps, mean_se, parse_threshold, print_table,
-                          summarize_ms, time_call, versions)
+                          versions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +83,7 @@ class NavCommand:
             cfg = controllers.controller_config(name, base)
             r = nav.run_episodes(cfg, guard, world, starts, goals, self.steps, seed=self.seed)
             results[name] = jax.tree_util.tree_map(np.asarray, r)
-            timing[name] = _plan_latency(cfg, guard, world.task(goals[0]), starts[0])
+            timing[name] = plan_latency(cfg, guard, world.task(goals[0]), starts[0], repeats=30)
         report = _report(names, results, timing, self._config(world, threshold, brt_info))
         text = dumps(report, indent=None)
         if self.out:
@@ -116,14 +116,6 @@ class NavCommand:
         cfg.update(threshold_used=threshold, world=world.describe(), brt=brt_info,
                    versions=versions(), device=device_description())
         return cfg
-
-
-def _plan_latency(cfg, guard, task, x) -> dict:
-    """Median wall time of one jitted planner call for one car (after compilation)."""
-    state = mppi.init(cfg, jax.random.PRNGKey(0))
-    fn = jax.jit(mppi.plan, static_argnums=0)
-    xj = jnp.asarray(x)
-    return summarize_ms(time_call(lambda: jax.block_until_ready(fn(cfg, state, xj, guard, task)), repeats=30))
 
 
 def _report(names, results, timing, config) -> dict:

@@ -2,6 +2,9 @@
 fields (tiny sizes: these check the commands, the figures come from docs/benchmarks.md)."""
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -58,24 +61,26 @@ print(json.dumps(threads))
 """
 
 
+def _fresh_python(*args: str) -> subprocess.CompletedProcess:
+    """``python args`` in a new process on the CPU (JAX not started yet)."""
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True,
+                          env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=120)
+
+
 def _threads(n: int) -> list:
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(n)], capture_output=True, text=True,
-                         env=env, check=True, timeout=120).stdout
-    return json.loads(out.splitlines()[-1])
+    run = _fresh_python("-c", _THREADS_SCRIPT, str(n))
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout.splitlines()[-1])
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+needs_affinity = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+
+
+@needs_affinity
 def test_xla_cpu_threads_sizes_the_pool_and_pins_nothing(capsys):
     """`size_xla_cpu_pool(1)`: XLA's CPU pool has one worker thread, and every thread of
     the process may still run on every allowed core. Without it the pool has one thread
     per allowed core."""
-    import os
-
     allowed = sorted(os.sched_getaffinity(0))
     default, one = _threads(0), _threads(1)
     pool = lambda threads: [name for name, _ in threads if "XLAEigen" in name]  # noqa: E731
@@ -91,19 +96,13 @@ def test_xla_cpu_threads_sizes_the_pool_and_pins_nothing(capsys):
         assert "--xla-cpu-threads must take effect before JAX starts" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+@needs_affinity
 def test_xla_cpu_threads_rejects_bad_counts(capsys):
     """More threads than allowed cores, or a negative count, is refused before JAX starts
     (in a fresh process); --cpu-cores and --xla-cpu-threads together are refused."""
-    import os
-    import subprocess
-    import sys
-
     allowed = len(os.sched_getaffinity(0))
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
     for bad in (allowed + 1, -1):
-        run = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "planner", "--xla-cpu-threads", str(bad)],
-                             capture_output=True, text=True, env=env, timeout=120)
+        run = _fresh_python("-m", "tools.cli", "bench", "planner", "--xla-cpu-threads", str(bad))
         assert run.returncode == 2, run.stderr
         assert f"--xla-cpu-threads must be between 1 and {allowed}, got {bad}" in run.stderr
     assert main(["bench", "planner", "--cpu-cores", "1", "--xla-cpu-threads", "1"]) == 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 import platform
 import statistics
@@ -64,8 +65,6 @@ def device_description() -> dict:
 
 def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:
     """The process's allowed cores and the first ``n`` of them, checked before JAX starts."""
-    import os
-
     import jax
 
     if not hasattr(os, "sched_setaffinity"):
@@ -81,8 +80,6 @@ def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:
 def pin_cores(n: int, option: str = "--cpu-cores") -> None:
     """Restricts this process to its first ``n`` allowed cores; must run before JAX
     creates its CPU client (the first array), which reads the allowed cores once."""
-    import os
-
     os.sched_setaffinity(0, _cores_for(n, option)[1])
 
 
@@ -94,8 +91,6 @@ def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
     created, then gives every thread of the process all of them back, so nothing stays
     pinned. Must run before JAX creates its CPU client (the first array).
     """
-    import os
-
     import jax
 
     allowed, first = _cores_for(n, option)
@@ -111,8 +106,6 @@ def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
 
 
 def _cpu_count() -> int:
-    import os
-
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:

@@ -139,8 +139,8 @@ class GridField:
 
     The table repeats the first node of each periodic axis after its last one, so the
     two nodes of a cell are always adjacent in memory: on a CPU a lookup is one gather
-    of a ``2 x ... x 2 x C`` block per query, in a kernel it is ``2^d * C`` scalar loads
-    with no wrap-around arithmetic.
+    of a ``2 x ... x 2 x C`` block per query, in a kernel it is one load per corner and
+    channel with no wrap-around arithmetic (of a corner's row of channels, for several).
 
     Attributes:
         table: ``(prod(padded_shape) * C,)`` float32, C-order over the padded grid shape,
@@ -181,8 +181,9 @@ class GridField:
         """Interpolates channels at ``x`` given as ``ndim`` arrays of one shape.
 
         Works with ``self.table`` a JAX array or a Pallas reference (any object that
-        supports ``table[int_array]``): on a reference every corner channel is a scalar
-        load, on an array one gather per query fetches the whole cell.
+        supports ``table[int_array]``): on a reference each corner is one load per channel,
+        or one row load of several contiguous channels (:meth:`_corner_rows`); on an array
+        one gather per query fetches the whole cell.
 
         Args:
             x: ``ndim`` coordinate arrays (or scalars) of one shape.
@@ -198,11 +199,38 @@ class GridField:
         c = self.channels
         strides = [int(v) * c for v in np.cumprod((1,) + self.padded_shape[::-1])[::-1][1:]]
         base = sum(i * st for i, st in zip(cell.index, strides))
-        acc = [0.0] * len(wanted)
-        for corner, w in zip(_corners(self.spec.ndim), cell.weights()):
-            offset = sum(bit * st for bit, st in zip(corner, strides))
-            acc = [a + w * self.table[base + (offset + ch)] for a, ch in zip(acc, wanted)]
+        offsets = [sum(bit * st for bit, st in zip(corner, strides)) for corner in _corners(self.spec.ndim)]
+        n = len(wanted)
+        if n > 1 and not n & (n - 1) and wanted == tuple(range(wanted[0], wanted[0] + n)):
+            acc = self._corner_rows(base, offsets, cell.weights(), wanted)
+        else:
+            acc = [0.0] * len(wanted)
+            for offset, w in zip(offsets, cell.weights()):
+                acc = [a + w * self.table[base + (offset + ch)] for a, ch in zip(acc, wanted)]
         return tuple(jnp.where(cell.inside, acc[j], self.outside[ch]) for j, ch in enumerate(wanted))
+
+    def _corner_rows(self, base, offsets, weights, wanted) -> list:
+        """Kernel lookup of ``wanted``, a power-of-two run of contiguous channels: one
+        ``(..., len(wanted))`` row load per corner.
+
+        A row's channels lie side by side in the table, so Triton reads it as one vector
+        load and spreads a sample's row over the threads that share the sample (two per
+        sample in a program of 16): they share its loads and interpolation instead of each
+        issuing ``2^d * C`` loads of its own. Each channel is then summed out of its
+        column. The sum over corners runs in the same order as the scalar path's. A clamp
+        for other widths would hide the contiguity from Triton, so they take the scalar
+        path.
+
+        Returns:
+            one array of the query shape per wanted channel (inside values only).
+        """
+        column = jax.lax.broadcasted_iota(jnp.int32, (len(wanted),), 0)
+        first = jnp.asarray(base)[..., None] + (wanted[0] + column)
+        acc = None
+        for offset, w in zip(offsets, weights):
+            term = jnp.asarray(w)[..., None] * self.table[first + offset]
+            acc = term if acc is None else acc + term
+        return [jnp.sum(jnp.where(column == j, acc, 0.0), axis=-1) for j in range(len(wanted))]
 
     def locate(self, x: Sequence) -> "Cell":
         """The cell holding each query point: lower-corner indices, fractions, inside flag."""

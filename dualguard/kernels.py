@@ -1,9 +1,10 @@
 """Fused GPU rollout: one Pallas (Triton) kernel for all samples and all steps.
 
 A ``lax.scan`` rollout launches a few kernels per step (about 10 us each on a GPU), so
-at H = 100 the launches alone cost about 1 ms. Here each program takes ``block``
-samples, one per thread, and loops over the horizon in registers; value grids and
-task arrays stay in global memory (L2-resident) and are gathered per step. The step
+at H = 100 the launches alone cost about 1 ms. Here each program takes
+``config.program_samples`` samples (one or two threads each) and loops over the horizon
+in registers; value grids and task arrays stay in global memory (L2-resident) and are
+gathered per step. The step
 itself is :func:`dualguard.mppi.sampled_control` then :func:`dualguard.mppi.advance`, the
 code the scan backend runs,
 so the two backends compute the same function (a test keeps them equal).
@@ -30,7 +31,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
     model = config.model
     nx, nu = model.nx, model.nu
     k, h, _ = noise.shape
-    block = config.block
+    block = config.program_samples
     k_pad = -(-k // block) * block
     noise_t = jnp.transpose(noise, (1, 2, 0))
     if k_pad != k:

@@ -60,11 +60,14 @@ class MPPIConfig:
         initial_control: ``(nu,)`` warm-start control (default: the box centre).
         backend: rollout implementation: ``auto`` (Pallas on GPU, scan elsewhere),
             ``scan``, ``pallas`` or ``pallas_interpret`` (the kernel on CPU, for tests).
-        block: samples per Pallas program (one per thread; 32 is one warp). A
-            DualGuard step issues 32 scattered loads per sample, and a streaming
-            multiprocessor's load unit is what limits it, so programs of one warp,
-            spread over more multiprocessors, are faster than wider ones while the GPU
-            has multiprocessors to spare (docs/benchmarks.md, "Samples per program").
+        block: samples per Pallas program, a power of two, or None for the default:
+            16 with the sample filter, 32 without. A program of up to 32 samples runs as
+            one warp. At 16 two threads share each sample, and the value lookup that a
+            filtered step waits on loads half of each corner's four channels on each of
+            them. Without that lookup the second thread only repeats the first one's
+            work. Programs of one warp spread over more multiprocessors, and at K = 1000
+            the GPU has multiprocessors to spare (docs/benchmarks.md, "Samples per
+            program" and "Channels over threads").
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).
@@ -88,7 +91,7 @@ class MPPIConfig:
     repair_rate: float = 0.1
     initial_control: tuple[float, ...] | None = None
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
-    block: int = 32
+    block: int | None = None
     record: bool = True
     name: str = "custom"
 
@@ -114,8 +117,8 @@ class MPPIConfig:
             raise ValueError(f"shield_gamma must be in (0, 1], got {self.shield_gamma!r}")
         if not isinstance(self.repair_steps, int) or self.repair_steps < 0:
             raise ValueError(f"repair_steps must be an integer >= 0, got {self.repair_steps!r}")
-        if self.block < 1 or self.block & (self.block - 1):
-            raise ValueError(f"block must be a power of two, got {self.block!r}")
+        if self.block is not None and (not isinstance(self.block, int) or self.block < 1 or self.block & (self.block - 1)):
+            raise ValueError(f"block must be a power of two (or None for the default), got {self.block!r}")
         if self.initial_control is not None:
             lo, hi = self.model.control_bounds()
             u0 = np.asarray(self.initial_control, np.float64)
@@ -126,6 +129,13 @@ class MPPIConfig:
     def uses_guard(self) -> bool:
         """Whether the value function is read at all."""
         return self.filter_samples or self.filter_output or self.cost_source in ("brt", "shield")
+
+    @property
+    def program_samples(self) -> int:
+        """Samples per Pallas program: ``block``, or by default 16 with the sample filter, 32 without."""
+        if self.block is not None:
+            return self.block
+        return 16 if self.filter_samples else 32
 
     def resolved_backend(self) -> str:
         if self.backend != "auto":

@@ -55,25 +55,30 @@ def test_outside_and_nan_are_unsafe_and_finite(grid):
     assert np.all(np.asarray(g) == 0)
 
 
-def test_reference_table_path_equals_array_path(grid):
-    """Inside a Pallas kernel the table is a memory reference and lookups are scalar loads."""
+@pytest.mark.parametrize("channels", [None, (1, 2), (0, 2), (2,), (1, 2, 3)])
+def test_reference_table_path_equals_array_path(grid, channels):
+    """Inside a Pallas kernel the table is a memory reference: a power-of-two run of
+    contiguous channels is read as one row per corner, any other selection as scalar
+    loads; both interpolate as the array path does."""
     from jax.experimental import pallas as pl
 
     spec, _, vg = grid
     rng = np.random.default_rng(2)
     pts = jnp.asarray(np.stack([rng.uniform(-2.5, 2.5, 64), rng.uniform(-1.5, 2, 64), rng.uniform(-4, 4, 64)]),
                       jnp.float32)
+    n = 4 if channels is None else len(channels)
 
     def kernel(table_ref, pts_ref, out_ref):
         field = GridField(table_ref, vg.field.spec, vg.field.channels, vg.field.outside)
-        out = field.lookup_parts([pts_ref[a, :] for a in range(3)])
-        for c in range(4):
+        out = field.lookup_parts([pts_ref[a, :] for a in range(3)], channels)
+        for c in range(n):
             out_ref[c, :] = out[c]
 
-    got = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((4, 64), jnp.float32), interpret=True)(
+    got = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((n, 64), jnp.float32), interpret=True)(
         vg.field.table, pts)
-    want = jnp.stack(vg.field.lookup_parts([pts[a] for a in range(3)]))
+    want = jnp.stack(vg.field.lookup_parts([pts[a] for a in range(3)], channels))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
+    assert np.any(np.asarray(got) != np.asarray(got)[:, :1]), "the queries spread over cells and the outside"
 
 
 def test_two_dimensional_field_with_channels():

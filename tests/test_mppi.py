@@ -167,6 +167,17 @@ def test_bad_inputs_raise_clear_errors(problem):
         base.with_(cost_source="cbf")
     with pytest.raises(ValueError, match="initial_control"):
         base.with_(initial_control=(3.0, 0.0))
+    with pytest.raises(ValueError, match="block must be a power of two"):
+        base.with_(block=24)
+
+
+def test_samples_per_program_default_to_the_sample_filter(problem):
+    """Two threads per sample (16 per program) where the filter's value lookup runs
+    every step, one (32) where it does not; an explicit block wins."""
+    base = problem[0]
+    assert controller_config("dualguard", base).program_samples == 16
+    assert {controller_config(n, base).program_samples for n in CONTROLLER_NAMES if n != "dualguard"} == {32}
+    assert controller_config("obs_penalty", base.with_(block=8)).program_samples == 8
 
 
 @pytest.mark.parametrize("backend", ["scan", FUSED])

@@ -40,7 +40,8 @@ class PlannerBench:
     """Rollout backends to compare (default: scan, plus pallas on a GPU)."""
     blocks: tuple[int, ...] = ()
     """Samples per Pallas program to compare on the pallas backends (default: the
-    planner's own, 32); the scan backend has no programs (its rows say block null)."""
+    planner's own: 16 for DualGuard, whose sample filter reads the value grid every step,
+    32 for the others); the scan backend has no programs (its rows say block null)."""
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers."""
     compare_graphs: bool = False
@@ -93,15 +94,16 @@ class PlannerBench:
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
             kernel = backend.startswith("pallas")
-            blocks = (self.blocks or (base.block,)) if kernel else (base.block,)
+            blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
             variants = [(name, block, graphs, wait) for block in blocks for graphs in graph_modes
                         for wait in self.waits for name in names]
-            steps, calls, chains = {}, {}, {}
+            steps, calls, chains, resolved = {}, {}, {}, {}
             for name, block, graphs, wait in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
                                                                      block=block, record=self.record))
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
+                resolved[name, block] = cfg.program_samples
                 if (name, block, graphs) not in steps:
                     steps[name, block, graphs] = _per_call_step(cfg, graphs)
                 calls[name, block, graphs, wait] = lambda step=steps[name, block, graphs], state=state, wait=wait: (
@@ -113,7 +115,7 @@ class PlannerBench:
             per_chain = time_interleaved(chains, max(3, self.repeats // 10))
             for name, block, graphs, wait in variants:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
-                       "block": block if kernel else None, "cuda_graphs": graphs, "wait": wait,
+                       "block": resolved[name, block] if kernel else None, "cuda_graphs": graphs, "wait": wait,
                        "record": self.record, "cpu_cores": dev["cpu_count"],
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"], "platform": dev["backend"],
                        "device": dev["device"], "task": self.task,

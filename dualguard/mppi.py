@@ -67,7 +67,7 @@ class MPPIConfig:
             them. Without that lookup the second thread only repeats the first one's
             work. Programs of one warp spread over more multiprocessors, and at K = 1000
             the GPU has multiprocessors to spare (docs/benchmarks.md, "Samples per
-            program" and "Channels over threads").
+            program" and "a corner's channels as one row").
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).

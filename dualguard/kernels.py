@@ -4,10 +4,10 @@ A ``lax.scan`` rollout launches a few kernels per step (about 10 us each on a GP
 at H = 100 the launches alone cost about 1 ms. Here each program takes
 ``config.program_samples`` samples (one or two threads each) and loops over the horizon
 in registers; value grids and task arrays stay in global memory (L2-resident) and are
-gathered per step. The step
-itself is :func:`dualguard.mppi.sampled_control` then :func:`dualguard.mppi.advance`, the
-code the scan backend runs,
-so the two backends compute the same function (a test keeps them equal).
+gathered per step. The step is built from the code the scan backend runs
+(:func:`dualguard.mppi.sampled_control`, :func:`dualguard.mppi.arrival_cost` and the
+model's step, which :func:`dualguard.mppi.advance` combines there), so the two backends
+compute the same function (a test keeps them equal).
 
 Layouts: noise ``(H, nu, K)``, states ``(H + 1, nx, K)``, controls ``(H, nu, K)``,
 filter flags ``(H, K)``: the sample axis is last so each row is a contiguous vector.

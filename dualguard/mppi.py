@@ -442,14 +442,33 @@ def plan(config: MPPIConfig, state: PlannerState, x, guard: ValueGrid | None, ta
 PER_CALL_COMPILER_OPTIONS = {"xla_gpu_enable_command_buffer": ""}
 
 
-def jit_plan(config: MPPIConfig):
+def jit_plan(config: MPPIConfig, control_to_host: bool = False):
     """:func:`plan` for ``config``, compiled for one call per control step from Python.
+
+    Args:
+        control_to_host: return ``u`` in pinned host memory of JAX's default device, so
+            a controller that sends it to a car reads it with NumPy without a separate
+            device-to-host copy (on an H100 that copy cost about 0.5 ms per call;
+            docs/benchmarks.md, "Reading the control on the host"). The planner state and
+            the info stay on the device.
 
     Returns:
         ``step(state, x, guard, task, switches=None) -> (state, u, info)``, jitted with
         :data:`PER_CALL_COMPILER_OPTIONS`. Inside a jitted closed loop, call :func:`plan`.
     """
-    return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS)
+    options = {"out_shardings": jit_plan_out_shardings()} if control_to_host else {}
+    return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS, **options)
+
+
+def jit_plan_out_shardings():
+    """``out_shardings`` of a plan ``(state, u, info)`` that returns ``u`` in pinned host
+    memory of JAX's default device (``jax_default_device``, else the first local one)."""
+    device = jax.config.jax_default_device
+    if isinstance(device, str):
+        device = jax.devices(device)[0]
+    device = device or jax.local_devices()[0]
+    on_device = jax.sharding.SingleDeviceSharding(device)
+    return on_device, jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host"), on_device
 
 
 def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None):

@@ -129,6 +129,24 @@ def test_jit_plan_is_plan(problem):
     np.testing.assert_array_equal(np.asarray(a.nominal), np.asarray(b.nominal))
 
 
+def test_jit_plan_control_to_host(problem):
+    """With ``control_to_host`` the control comes back in pinned host memory, the same
+    values as the device build's, and the planner state and info stay on the device, so
+    the state chains into the next call."""
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base)
+    on_host, on_device = mppi.jit_plan(cfg, control_to_host=True), mppi.jit_plan(cfg)
+    a = b = mppi.init(cfg, jax.random.PRNGKey(3))
+    for _ in range(2):
+        a, u_a, info_a = on_host(a, x0, guard, task)
+        b, u_b, info_b = on_device(b, x0, guard, task)
+        assert u_a.sharding.memory_kind == "pinned_host"
+        assert u_b.sharding.memory_kind == "device"
+        assert {leaf.sharding.memory_kind for leaf in jax.tree_util.tree_leaves((a, info_a))} == {"device"}
+        np.testing.assert_array_equal(np.asarray(u_a), np.asarray(u_b))
+        np.testing.assert_array_equal(np.asarray(info_a.costs), np.asarray(info_b.costs))
+
+
 def test_nan_state_is_flagged_and_control_stays_finite(problem):
     base, guard, task, _ = problem
     cfg = controller_config("dualguard", base)

@@ -48,10 +48,12 @@ class PlannerBench:
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run
     the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say
     which in `cuda_graphs`."""
-    waits: tuple[Literal["outputs", "u", "host"], ...] = ("outputs",)
+    waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
     """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u'
     (until the control is), 'host' (until the control is copied to host memory, as a
-    controller that sends it to a car must). Several give one row each (`wait`)."""
+    controller that sends it to a car must), 'pinned' (the plan returns the control in
+    pinned host memory, `mppi.jit_plan(config, control_to_host=True)`, and NumPy reads
+    it). Several give one row each (`wait`)."""
     record: bool = False
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
@@ -104,9 +106,10 @@ class PlannerBench:
                                                                      block=block, record=self.record))
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 resolved[name, block] = cfg.program_samples
-                if (name, block, graphs) not in steps:
-                    steps[name, block, graphs] = _per_call_step(cfg, graphs)
-                calls[name, block, graphs, wait] = lambda step=steps[name, block, graphs], state=state, wait=wait: (
+                executable = (name, block, graphs, wait == "pinned")
+                if executable not in steps:
+                    steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned")
+                calls[name, block, graphs, wait] = lambda step=steps[executable], state=state, wait=wait: (
                     _WAITS[wait](step(state, x0, guard, task)))
                 if self.inner_steps > 0 and (name, block) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
@@ -130,10 +133,14 @@ class PlannerBench:
         return 0
 
 
-def _per_call_step(cfg, cuda_graphs: bool):
+def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False):
     """The plan called once per step: `mppi.jit_plan`, or jitted with XLA's default options
-    (the whole plan as one CUDA graph on a GPU)."""
-    return jax.jit(functools.partial(mppi.plan, cfg)) if cuda_graphs else mppi.jit_plan(cfg)
+    (the whole plan as one CUDA graph on a GPU); the control in pinned host memory with
+    ``control_to_host``."""
+    if not cuda_graphs:
+        return mppi.jit_plan(cfg, control_to_host)
+    options = {"out_shardings": mppi.jit_plan_out_shardings()} if control_to_host else {}
+    return jax.jit(functools.partial(mppi.plan, cfg), **options)
 
 
 # How a timed plan call waits for its result ``(state, u, info)``.
@@ -141,6 +148,7 @@ _WAITS = {
     "outputs": jax.block_until_ready,
     "u": lambda out: out[1].block_until_ready(),
     "host": lambda out: np.asarray(out[1]),
+    "pinned": lambda out: np.asarray(out[1]),
 }
 
 

@@ -6,7 +6,8 @@ filter their samples and one for the rest, and episode ``i`` of every controller
 shares the same random stream (start,
 randomisation, observation noise, planner noise), so the comparison uses common random
 numbers. Planner compute time is measured separately, per controller, with its static
-configuration on one car (that is what runs on a real car).
+configuration on one car, as a car's controller calls it: from the call until ``u`` is
+read on the host (:func:`sim.timing.plan_latency`).
 """
 
 from __future__ import annotations
@@ -127,8 +128,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
 
     x0 = jnp.asarray(setup.track.start_pose, jnp.float32)
     for name in tqdm(names, desc="planner timing", disable=not progress, leave=False):
-        timing[name] = plan_latency(controllers.controller_config(name, base.with_(record=True)), setup.guard,
-                                    setup.task, x0, cfg.timing_repeats)
+        timing[name] = plan_latency(controllers.controller_config(name, base), setup.guard, setup.task, x0,
+                                    cfg.timing_repeats)
     details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
     return EvalResult(cfg, summary, details, setup, threshold)

@@ -41,9 +41,12 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
 
 
 def plan_latency(config: mppi.MPPIConfig, guard, task, x0, repeats: int) -> dict:
-    """:func:`summarize_ms` of one :func:`~dualguard.mppi.jit_plan` call for one car at
-    ``x0 (nx,)``, after compilation (the first warm-up call compiles)."""
+    """:func:`summarize_ms` of one planner call for one car at ``x0 (nx,)`` as a car's
+    controller makes it, after compilation (the first warm-up call compiles): the plan
+    without ``record`` (a controller keeps no sample trajectories), from the call until
+    ``u`` is read on the host (``mppi.jit_plan(..., control_to_host=True)``)."""
+    config = config.with_(record=False)
     state = mppi.init(config, jax.random.PRNGKey(0))
-    step = mppi.jit_plan(config)
+    step = mppi.jit_plan(config, control_to_host=True)
     x0 = jnp.asarray(x0)
-    return summarize_ms(time_call(lambda: jax.block_until_ready(step(state, x0, guard, task)), repeats))
+    return summarize_ms(time_call(lambda: np.asarray(step(state, x0, guard, task)[1]), repeats))

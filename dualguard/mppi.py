@@ -456,11 +456,11 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False):
         ``step(state, x, guard, task, switches=None) -> (state, u, info)``, jitted with
         :data:`PER_CALL_COMPILER_OPTIONS`. Inside a jitted closed loop, call :func:`plan`.
     """
-    options = {"out_shardings": jit_plan_out_shardings()} if control_to_host else {}
+    options = {"out_shardings": control_to_host_shardings()} if control_to_host else {}
     return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS, **options)
 
 
-def jit_plan_out_shardings():
+def control_to_host_shardings():
     """``out_shardings`` of a plan ``(state, u, info)`` that returns ``u`` in pinned host
     memory of JAX's default device (``jax_default_device``, else the first local one)."""
     device = jax.config.jax_default_device

@@ -448,7 +448,7 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False):
     Args:
         control_to_host: return ``u`` in pinned host memory of JAX's default device, so
             a controller that sends it to a car reads it with NumPy without a separate
-            device-to-host copy (on an H100 that copy cost about 0.5 ms per call;
+            device-to-host copy (on an H100 that copy cost 0.4-0.5 ms per call;
             docs/benchmarks.md, "Reading the control on the host"). The planner state and
             the info stay on the device.
 

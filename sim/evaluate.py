@@ -7,7 +7,7 @@ shares the same random stream (start,
 randomisation, observation noise, planner noise), so the comparison uses common random
 numbers. Planner compute time is measured separately, per controller, with its static
 configuration on one car, as a car's controller calls it: from the call until ``u`` is
-read on the host (:func:`sim.timing.plan_latency`).
+read on the host (:func:`sim.timing.plan_latencies`, all controllers timed in turn).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 
 from dualguard import controllers, filters, mppi, racing
 from sim import closed_loop, env as env_lib, events, randomize
-from sim.timing import plan_latency
+from sim.timing import plan_latencies
 
 TABLE_FIELDS = ("episodes", "failures", "failure_rate", "rel_cost", "rel_cost_se", "comp_time_ms", "speed_mps",
                 "lap_time_s", "laps", "interventions", "min_value", "max_mismatch_mps")
@@ -62,7 +62,7 @@ class EvalConfig:
     randomization: randomize.RandomizationConfig = randomize.RandomizationConfig()
     time_limit: float | None = None
     backend: str = "auto"
-    timing_repeats: int = 20
+    timing_repeats: int = 50
     brt: racing.BrtSettings = racing.BrtSettings()
 
     def __post_init__(self):
@@ -123,13 +123,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
         for i, name in enumerate(group):
             runs[name] = jax.tree_util.tree_map(lambda a: a[i * n:(i + 1) * n], out)
     final, records = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *[runs[name] for name in names])
-    timing = {}
-    from tqdm.auto import tqdm
-
-    x0 = jnp.asarray(setup.track.start_pose, jnp.float32)
-    for name in tqdm(names, desc="planner timing", disable=not progress, leave=False):
-        timing[name] = plan_latency(controllers.controller_config(name, base), setup.guard, setup.task, x0,
-                                    cfg.timing_repeats)
+    log("  timing each planner for one car...")
+    timing = plan_latencies({name: controllers.controller_config(name, base) for name in names}, setup.guard,
+                            setup.task, jnp.asarray(setup.track.start_pose, jnp.float32), cfg.timing_repeats,
+                            progress)
     details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
     return EvalResult(cfg, summary, details, setup, threshold)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Callable, Hashable, Iterable
 
@@ -40,13 +41,26 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
             "min_ms": float(np.min(ms)), "repeats": int(ms.size)}
 
 
-def plan_latency(config: mppi.MPPIConfig, guard, task, x0, repeats: int) -> dict:
-    """:func:`summarize_ms` of one planner call for one car at ``x0 (nx,)`` as a car's
-    controller makes it, after compilation (the first warm-up call compiles): the plan
-    without ``record`` (a controller keeps no sample trajectories), from the call until
-    ``u`` is read on the host (``mppi.jit_plan(..., control_to_host=True)``)."""
-    config = config.with_(record=False)
-    state = mppi.init(config, jax.random.PRNGKey(0))
-    step = mppi.jit_plan(config, control_to_host=True)
+def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats: int,
+                   progress: bool = False) -> dict[str, dict]:
+    """:func:`summarize_ms` per named planner of one call for one car at ``x0 (nx,)`` as a
+    car's controller makes it: the plan without ``record`` (a controller keeps no sample
+    trajectories), from the call until ``u`` is read on the host
+    (``mppi.jit_plan(..., control_to_host=True)``). Each is compiled first, then all are
+    timed in turn (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
+    from tqdm.auto import tqdm
+
     x0 = jnp.asarray(x0)
-    return summarize_ms(time_call(lambda: np.asarray(step(state, x0, guard, task)[1]), repeats))
+    calls = {}
+    for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
+                             leave=False):
+        config = config.with_(record=False)
+        step = mppi.jit_plan(config, control_to_host=True)
+        calls[name] = functools.partial(_read_control, step, mppi.init(config, jax.random.PRNGKey(0)), x0, guard,
+                                        task)
+        calls[name]()
+    return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
+
+
+def _read_control(step, state, x0, guard, task) -> np.ndarray:
+    return np.asarray(step(state, x0, guard, task)[1])

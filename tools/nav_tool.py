@@ -15,7 +15,7 @@ from dualguard.grid import ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid
-from sim.timing import plan_latency
+from sim.timing import plan_latencies
 from tools.common import (CommandError, device_description, dumps, mean_se, parse_threshold, print_table,
                           versions)
 
@@ -76,14 +76,15 @@ class NavCommand:
         base = mppi.MPPIConfig(model=model, samples=self.samples, horizon=self.horizon, dt=0.02,
                                temperature=self.temperature, noise_std=(self.noise_std,),
                                filter_threshold=threshold)
-        results, timing = {}, {}
+        results = {}
         from tqdm.auto import tqdm
 
         for name in tqdm(names, desc="controllers", disable=self.json, leave=False):
             cfg = controllers.controller_config(name, base)
             r = nav.run_episodes(cfg, guard, world, starts, goals, self.steps, seed=self.seed)
             results[name] = jax.tree_util.tree_map(np.asarray, r)
-            timing[name] = plan_latency(cfg, guard, world.task(goals[0]), starts[0], repeats=30)
+        timing = plan_latencies({name: controllers.controller_config(name, base) for name in names}, guard,
+                                world.task(goals[0]), starts[0], repeats=30, progress=not self.json)
         report = _report(names, results, timing, self._config(world, threshold, brt_info))
         text = dumps(report, indent=None)
         if self.out:

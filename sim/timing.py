@@ -1,4 +1,5 @@
-"""Wall-clock timing of blocking calls, and of one jitted planner call, after compilation."""
+"""Wall-clock timing of blocking calls, and of planners called as a car's controller
+calls them, after compilation."""
 
 from __future__ import annotations
 
@@ -27,11 +28,6 @@ def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
             fn()
             out[name].append(time.perf_counter() - t0)
     return out
-
-
-def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[float]:
-    """Wall-clock seconds of ``fn()`` (which must block until its result is ready)."""
-    return time_interleaved({"": fn}, repeats, warmup)[""]
 
 
 def summarize_ms(seconds: Iterable[float]) -> dict:

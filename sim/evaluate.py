@@ -88,6 +88,7 @@ class EvalResult:
     details: dict
     setup: racing.RacingSetup
     threshold: float
+    planner: mppi.PlannerConfig  # the settings every controller was built from (threshold, K, H, backend)
 
 
 def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool = True) -> EvalResult:
@@ -129,7 +130,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
                             progress)
     details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
-    return EvalResult(cfg, summary, details, setup, threshold)
+    return EvalResult(cfg, summary, details, setup, threshold, base)
 
 
 def _groups(names) -> list[tuple[str, ...]]:

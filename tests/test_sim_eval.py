@@ -126,6 +126,9 @@ def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, ca
     config = summary["config"]
     assert config["seed"] == 0 and config["brt"]["fingerprint"] and config["versions"]["jax"]
     assert summary["disturbance_bound_mps"] == [0.12, 0.08] and config["model"]["disturbance_max"] == [0.12, 0.08]
+    planner = config["planner"]
+    assert (planner["samples"], planner["horizon"], planner["record"]) == (16, 8, False)
+    assert planner["filter_threshold"] == config["threshold_used"] > 0
     with open(out / "summary.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["controller"] for r in rows] == ["dualguard", "obs_penalty"] and fields <= set(rows[0])

@@ -95,8 +95,8 @@ class EvalCommand:
             "brt": {"fingerprint": result.setup.brt.fingerprint, "file": str(result.setup.brt.path),
                     **{k: result.setup.brt.info.get(k) for k in ("converged", "horizon", "max_change", "grid_shape",
                                                                  "safe_fraction")}},
-            "planner": {k: v for k, v in dataclasses.asdict(result.setup.base_config).items() if k != "model"},
-            "model": result.setup.base_config.model.params(),
+            "planner": {k: v for k, v in dataclasses.asdict(result.planner).items() if k != "model"},
+            "model": result.planner.model.params(),
             "versions": versions(), "device": device_description(),
             "created": datetime.datetime.now().isoformat(timespec="seconds"),
         }

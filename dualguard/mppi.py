@@ -456,19 +456,25 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False):
         ``step(state, x, guard, task, switches=None) -> (state, u, info)``, jitted with
         :data:`PER_CALL_COMPILER_OPTIONS`. Inside a jitted closed loop, call :func:`plan`.
     """
-    options = {"out_shardings": control_to_host_shardings()} if control_to_host else {}
+    options = control_to_host_options() if control_to_host else {}
     return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS, **options)
 
 
-def control_to_host_shardings():
-    """``out_shardings`` of a plan ``(state, u, info)`` that returns ``u`` in pinned host
-    memory of JAX's default device (``jax_default_device``, else the first local one)."""
+def control_to_host_options() -> dict:
+    """``jax.jit`` options for a plan ``(state, u, info)`` that returns ``u`` in pinned host
+    memory of JAX's default device (``jax_default_device``, else the first local one).
+
+    The state and info come back committed to that device, so every argument is placed
+    there too: the state a call returns then chains into the next call with the same
+    signature as :func:`init`'s, instead of compiling the plan a second time.
+    """
     device = jax.config.jax_default_device
     if isinstance(device, str):
         device = jax.devices(device)[0]
     device = device or jax.local_devices()[0]
     on_device = jax.sharding.SingleDeviceSharding(device)
-    return on_device, jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host"), on_device
+    pinned = jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host")
+    return {"in_shardings": on_device, "out_shardings": (on_device, pinned, on_device)}
 
 
 def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None):

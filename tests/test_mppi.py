@@ -1,6 +1,7 @@
 """The JAX planner against a NumPy loop of Algorithm 1, its backends, batching and validation."""
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -129,17 +130,19 @@ def test_jit_plan_is_plan(problem):
     np.testing.assert_array_equal(np.asarray(a.nominal), np.asarray(b.nominal))
 
 
-def test_jit_plan_control_to_host(problem):
+def test_jit_plan_control_to_host(problem, caplog):
     """With ``control_to_host`` the control comes back in pinned host memory, the same
     values as the device build's, and the planner state and info stay on the device, so
-    the state chains into the next call."""
+    the state chains into the next call without compiling the plan again."""
     base, guard, task, x0 = problem
     cfg = controller_config("dualguard", base)
     on_host, on_device = mppi.jit_plan(cfg, control_to_host=True), mppi.jit_plan(cfg)
     a = b = mppi.init(cfg, jax.random.PRNGKey(3))
-    for _ in range(2):
-        a, u_a, info_a = on_host(a, x0, guard, task)
-        b, u_b, info_b = on_device(b, x0, guard, task)
+    for i in range(3):
+        with jax.log_compiles(i > 0), caplog.at_level(logging.WARNING):
+            a, u_a, info_a = on_host(a, x0, guard, task)
+            b, u_b, info_b = on_device(b, x0, guard, task)
+        assert not [r for r in caplog.records if "Compiling" in r.getMessage()], "a chained call compiled again"
         assert u_a.sharding.memory_kind == "pinned_host"
         assert u_b.sharding.memory_kind == "device"
         assert {leaf.sharding.memory_kind for leaf in jax.tree_util.tree_leaves((a, info_a))} == {"device"}

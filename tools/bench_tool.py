@@ -139,7 +139,7 @@ def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False):
     ``control_to_host``."""
     if not cuda_graphs:
         return mppi.jit_plan(cfg, control_to_host)
-    options = {"out_shardings": mppi.control_to_host_shardings()} if control_to_host else {}
+    options = mppi.control_to_host_options() if control_to_host else {}
     return jax.jit(functools.partial(mppi.plan, cfg), **options)
 
 

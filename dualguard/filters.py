@@ -27,6 +27,9 @@ def least_restrictive(model, guard: ValueGrid, x, u_nominal, threshold: float):
     return jnp.where(active, model.optimal_safe_control(x, grad), u_nominal), active
 
 
+_REPAIR_UNROLL = 16  # steps unrolled per loop iteration
+
+
 def shield_repair(model, guard: ValueGrid, x, u, dt: float, gamma: float, steps: int, rate: float):
     """Shield-MPPI repair (Yin et al., RA-L 2023): gradient steps on the discrete CBF condition.
 
@@ -50,7 +53,9 @@ def shield_repair(model, guard: ValueGrid, x, u, dt: float, gamma: float, steps:
         new = jnp.clip(u + rate * span * direction, lo, hi)
         return jnp.where(v1 < target, new, u), None
 
-    repaired, _ = jax.lax.scan(one, u, None, length=steps)
+    # Unrolled: as a rolled loop these few scalar steps made Shield-MPPI's plan 13-25 %
+    # slower on a GPU (docs/benchmarks.md, "Shield-MPPI's repair unrolled").
+    repaired, _ = jax.lax.scan(one, u, None, length=steps, unroll=max(1, min(steps, _REPAIR_UNROLL)))
     return repaired, jnp.any(repaired != u)
 
 

@@ -3,7 +3,6 @@ calls them, after compilation."""
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Callable, Hashable, Iterable
 
@@ -40,8 +39,9 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
 def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats: int,
                    progress: bool = False) -> dict[str, dict]:
     """:func:`summarize_ms` per named planner of one call for one car at ``x0 (nx,)`` as a
-    car's controller makes it: the plan without ``record`` (a controller keeps no sample
-    trajectories), from the call until ``u`` is read on the host
+    car's controller makes it (:class:`ChainedPlan`): the plan without ``record`` (a
+    controller keeps no sample trajectories), each call from the state the last one
+    returned, from the call until ``u`` is read on the host
     (``mppi.jit_plan(..., control_to_host=True)``). Each is compiled first, then all are
     timed in turn (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
     from tqdm.auto import tqdm
@@ -51,12 +51,26 @@ def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats
     for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
                              leave=False):
         config = config.with_(record=False)
-        step = mppi.jit_plan(config, control_to_host=True)
-        calls[name] = functools.partial(_read_control, step, mppi.init(config, jax.random.PRNGKey(0)), x0, guard,
-                                        task)
+        calls[name] = ChainedPlan(mppi.jit_plan(config, control_to_host=True), mppi.init(config, jax.random.PRNGKey(0)),
+                                  (x0, guard, task), read_control)
         calls[name]()
     return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
 
 
-def _read_control(step, state, x0, guard, task) -> np.ndarray:
-    return np.asarray(step(state, x0, guard, task)[1])
+def read_control(out) -> np.ndarray:
+    """Waits for a plan's ``(state, u, info)`` as a car's controller does: ``u`` read by NumPy."""
+    return np.asarray(out[1])
+
+
+class ChainedPlan:
+    """One per-call plan as a controller calls it, each call from the planner state the
+    previous call returned (so buffers change from call to call, as they do in a car;
+    a CUDA graph, for one, pays for that), waiting with ``wait((state, u, info))``."""
+
+    def __init__(self, step: Callable, state: mppi.PlannerState, args: tuple, wait: Callable):
+        self.step, self.state, self.args, self.wait = step, state, args, wait
+
+    def __call__(self):
+        out = self.step(self.state, *self.args)
+        self.state = out[0]
+        return self.wait(out)

@@ -150,6 +150,25 @@ def test_jit_plan_control_to_host(problem, caplog):
         np.testing.assert_array_equal(np.asarray(info_a.costs), np.asarray(info_b.costs))
 
 
+def test_timed_plan_chains_the_state(problem):
+    """The timing harness calls a plan as a controller does: from the state the last call
+    returned, reading ``u`` on the host."""
+    from sim.timing import ChainedPlan, read_control
+
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base)
+    step = mppi.jit_plan(cfg, control_to_host=True)
+    timed = ChainedPlan(step, mppi.init(cfg, jax.random.PRNGKey(5)), (x0, guard, task), read_control)
+    state = mppi.init(cfg, jax.random.PRNGKey(5))
+    for _ in range(3):
+        state, u, _ = step(state, x0, guard, task)
+        u_timed = timed()
+        assert isinstance(u_timed, np.ndarray)
+        np.testing.assert_array_equal(u_timed, np.asarray(u))
+    np.testing.assert_array_equal(np.asarray(timed.state.nominal), np.asarray(state.nominal))
+    np.testing.assert_array_equal(np.asarray(timed.state.key), np.asarray(state.key))
+
+
 def test_nan_state_is_flagged_and_control_stays_finite(problem):
     base, guard, task, _ = problem
     cfg = controller_config("dualguard", base)

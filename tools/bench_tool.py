@@ -9,11 +9,10 @@ from typing import Annotated, Literal, Union
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import tyro
 
 from dualguard import controllers, mppi
-from sim.timing import summarize_ms, time_interleaved
+from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
 from tools.common import CommandError, device_description, dumps, pin_cores, size_xla_cpu_pool
 
 
@@ -43,7 +42,9 @@ class PlannerBench:
     planner's own: 16 for DualGuard, whose sample filter reads the value grid every step,
     32 for the others); the scan backend has no programs (its rows say block null)."""
     repeats: int = 50
-    """Timed calls per configuration (after two warm-up calls), interleaved across controllers."""
+    """Timed calls per configuration (after two warm-up calls), interleaved across
+    controllers, each from the planner state the previous call returned, as a controller
+    calls it."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run
     the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say
@@ -109,8 +110,8 @@ class PlannerBench:
                 executable = (name, block, graphs, wait == "pinned")
                 if executable not in steps:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned")
-                calls[name, block, graphs, wait] = lambda step=steps[executable], state=state, wait=wait: (
-                    _WAITS[wait](step(state, x0, guard, task)))
+                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], state, (x0, guard, task),
+                                                               _WAITS[wait])
                 if self.inner_steps > 0 and (name, block) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
                     chains[name, block] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
@@ -147,8 +148,8 @@ def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False):
 _WAITS = {
     "outputs": jax.block_until_ready,
     "u": lambda out: out[1].block_until_ready(),
-    "host": lambda out: np.asarray(out[1]),
-    "pinned": lambda out: np.asarray(out[1]),
+    "host": read_control,
+    "pinned": read_control,
 }
 
 

@@ -258,10 +258,18 @@ class GridField:
 
         One gather op per query batch: XLA on the CPU pays per gather op and per fused
         consumer, not per byte, so whole cells beat one gather per corner and channel.
+        A single query (the executed control's filter, Shield's repair) is a dynamic
+        slice instead, whose index arithmetic XLA fuses into the interpolation (the same
+        values; on a GPU Shield-MPPI's plan took 12-16 % less time per call,
+        docs/benchmarks.md).
         """
         ndim, c = self.spec.ndim, self.channels
         table = self.table.reshape(self.padded_shape + (c,))
-        idx = jnp.stack(jnp.broadcast_arrays(*cell.index), -1)
+        corner = jnp.broadcast_arrays(*cell.index)
+        if corner[0].ndim == 0:
+            block = jax.lax.dynamic_slice(table, (*corner, jnp.zeros((), jnp.int32)), (2,) * ndim + (c,))
+            return block.reshape((2 ** ndim, c))
+        idx = jnp.stack(corner, -1)
         batch = idx.shape[:-1]
         flat_idx = idx.reshape(-1, ndim)
         zero = jnp.zeros((flat_idx.shape[0], 1), jnp.int32)

@@ -38,6 +38,22 @@ def test_value_and_gradient_match_scipy(grid):
         np.testing.assert_allclose(np.asarray(g[:, a]), _scipy_reference(spec, table[..., 1 + a], pts), atol=2e-4)
 
 
+def test_single_query_equals_batched(grid):
+    """One query point takes a dynamic slice instead of the batch's gather: the same
+    values, at the grid's edges, across the periodic seam, outside and at NaN."""
+    spec, values, vg = grid
+    rng = np.random.default_rng(2)
+    pts = np.stack([rng.uniform(-2.5, 2.5, 40), rng.uniform(-1.5, 2.0, 40), rng.uniform(-9, 9, 40)], -1)
+    pts = np.concatenate([pts, [[-2.0, -1.0, -np.pi], [2.0, 1.5, np.pi], [0.3, 0.2, np.nan]]]).astype(np.float32)
+    v, g = vg.value_and_grad(jnp.asarray(pts))
+    single = jax.jit(vg.value_and_grad)
+    for i, p in enumerate(pts):
+        v1, g1 = single(jnp.asarray(p))
+        assert v1.shape == () and g1.shape == (3,)
+        np.testing.assert_allclose(np.asarray(v1), np.asarray(v[i]), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(g1), np.asarray(g[i]), rtol=1e-6, atol=1e-6)
+
+
 def test_node_gradient_is_central_difference(grid):
     spec, values, vg = grid
     g = vg.field.node_values()[..., 1:]

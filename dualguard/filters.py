@@ -54,7 +54,7 @@ def shield_repair(model, guard: ValueGrid, x, u, dt: float, gamma: float, steps:
         return jnp.where(v1 < target, new, u), None
 
     # Unrolled: as a rolled loop these few scalar steps made Shield-MPPI's plan 13-25 %
-    # slower on a GPU (docs/benchmarks.md, "Shield-MPPI's repair unrolled").
+    # slower on a GPU (docs/benchmarks.md, "Calls chained as a controller makes them").
     repaired, _ = jax.lax.scan(one, u, None, length=steps, unroll=max(1, min(steps, _REPAIR_UNROLL)))
     return repaired, jnp.any(repaired != u)
 

@@ -88,7 +88,7 @@ class EvalResult:
     details: dict
     setup: racing.RacingSetup
     threshold: float
-    planner: mppi.PlannerConfig  # the settings every controller was built from (threshold, K, H, backend)
+    planner: mppi.MPPIConfig  # the settings every controller was built from (threshold, K, H, backend)
 
 
 def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool = True) -> EvalResult:

@@ -87,7 +87,6 @@ class EvalResult:
     summary: dict
     details: dict
     setup: racing.RacingSetup
-    threshold: float
     planner: mppi.MPPIConfig  # the settings every controller was built from (threshold, K, H, backend)
 
 
@@ -130,7 +129,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
                             progress)
     details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
-    return EvalResult(cfg, summary, details, setup, threshold, base)
+    return EvalResult(cfg, summary, details, setup, base)
 
 
 def _groups(names) -> list[tuple[str, ...]]:

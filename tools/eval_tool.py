@@ -89,7 +89,7 @@ class EvalCommand:
         result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr))
         provenance = {
             "options": {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()},
-            "seed": self.seed, "threshold_used": result.threshold,
+            "seed": self.seed, "threshold_used": result.planner.filter_threshold,
             "track": {"name": result.setup.track.name, "fingerprint": result.setup.track.fingerprint(),
                       "length_m": result.setup.track.length},
             "brt": {"fingerprint": result.setup.brt.fingerprint, "file": str(result.setup.brt.path),

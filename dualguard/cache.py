@@ -12,7 +12,7 @@ import pathlib
 from typing import Callable
 
 from dualguard.grid import ValueGrid
-from dualguard.value_file import ValueFile, fingerprint, load_value_file, save_value_file
+from dualguard.value_file import StaleValueFileError, ValueFile, fingerprint, load_value_file, save_value_file
 
 
 def cache_dir() -> pathlib.Path:
@@ -23,10 +23,19 @@ def cache_dir() -> pathlib.Path:
     return path
 
 
+def cached_path(name: str, recipe: dict) -> pathlib.Path:
+    """Where the cache keeps the value file of ``recipe`` under the stem ``name``."""
+    return cache_dir() / f"{name}-{fingerprint(recipe)}.npz"
+
+
 def cached_value_file(name: str, recipe: dict, build: Callable[[], tuple[ValueGrid, dict]],
                       path: pathlib.Path | None = None, rebuild: bool = False,
                       log: Callable[[str], None] = print) -> ValueFile:
     """Loads the value file for ``recipe`` or builds and stores it.
+
+    In the cache folder a damaged or stale file is rebuilt, saying why. A file at an
+    explicit ``path`` is the caller's: one that is not a value file is never
+    overwritten, and one built from another recipe only with ``rebuild``.
 
     Args:
         name: file stem inside the cache (e.g. the track name).
@@ -34,14 +43,28 @@ def cached_value_file(name: str, recipe: dict, build: Callable[[], tuple[ValueGr
         build: returns ``(grid, info)`` when a (re)build is needed.
         path: explicit file location instead of the cache folder.
         rebuild: build even if a matching file exists.
+
+    Raises:
+        ValueError: an explicit ``path`` holds something other than a value file.
+        StaleValueFileError: an explicit ``path`` holds another recipe's file, without ``rebuild``.
     """
     fp = fingerprint(recipe)
-    path = pathlib.Path(path) if path is not None else cache_dir() / f"{name}-{fp}.npz"
-    if path.exists() and not rebuild:
+    explicit = path is not None
+    path = pathlib.Path(path) if explicit else cached_path(name, recipe)
+    if path.exists():
         try:
-            return load_value_file(path, expected_fingerprint=fp)
-        except ValueError as err:
+            found = load_value_file(path, expected_fingerprint=fp)
+        except StaleValueFileError as err:
+            if explicit and not rebuild:
+                raise StaleValueFileError(f"{err} Or pass --rebuild to replace it.") from None
             log(f"rebuilding {path}: {err}")
+        except ValueError as err:
+            if explicit:
+                raise ValueError(f"{err}; refusing to overwrite it with a value file") from None
+            log(f"rebuilding {path}: {err}")
+        else:
+            if not rebuild:
+                return found
     grid, info = build()
     save_value_file(path, grid, recipe, info)
     return load_value_file(path, expected_fingerprint=fp)

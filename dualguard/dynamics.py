@@ -45,6 +45,26 @@ def _check_interval(name: str, lo: float, hi: float) -> None:
         raise ValueError(f"{name} must satisfy finite lo <= hi, got [{lo!r}, {hi!r}]")
 
 
+def _coerce_fields(model, scalars: tuple[str, ...], vectors: dict[str, int]) -> None:
+    """Stores each named field of a frozen ``model`` as a float (``scalars``) or a tuple of
+    ``n`` floats (``vectors``), so a model built from lists or NumPy numbers stays hashable
+    (it is a static jit argument); anything else raises a ValueError naming the field."""
+    for name in scalars:
+        value = getattr(model, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        object.__setattr__(model, name, float(value))
+    for name, n in vectors.items():
+        value = getattr(model, name)
+        try:
+            items = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be {n} numbers, got {value!r}") from None
+        if len(items) != n:
+            raise ValueError(f"{name} needs {n} entries, got {len(items)}: {value!r}")
+        object.__setattr__(model, name, items)
+
+
 class _Model:
     """Array-level API shared by all models; subclasses implement the ``*_parts`` math."""
 
@@ -57,8 +77,6 @@ class _Model:
     def _check_common(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; valid: {', '.join(INTEGRATORS)}")
-        if len(self.disturbance_max) != self.nd:
-            raise ValueError(f"disturbance_max needs {self.nd} entries, got {len(self.disturbance_max)}")
         for i, b in enumerate(self.disturbance_max):
             if not (math.isfinite(b) and b >= 0):
                 raise ValueError(f"disturbance_max[{i}] must be finite and >= 0, got {b!r}")
@@ -185,6 +203,7 @@ class KinematicBicycle(_Model):
     nd = 2
 
     def __post_init__(self):
+        _coerce_fields(self, ("wheelbase",), {"speed_range": 2, "steer_range": 2, "disturbance_max": self.nd})
         _check_positive("wheelbase", self.wheelbase)
         _check_interval("speed_range", *self.speed_range)
         _check_interval("steer_range", *self.steer_range)
@@ -246,6 +265,7 @@ class DubinsCar(_Model):
     nd = 2
 
     def __post_init__(self):
+        _coerce_fields(self, ("speed", "turn_rate_max"), {"disturbance_max": self.nd})
         _check_positive("speed", self.speed)
         _check_positive("turn_rate_max", self.turn_rate_max)
         self._check_common()
@@ -282,5 +302,7 @@ def model_from_params(params: dict) -> _Model:
     if name not in classes:
         raise ValueError(f"unknown model {name!r}; valid: {', '.join(sorted(classes))}")
     fields = {f.name for f in dataclasses.fields(classes[name])}
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items() if k in fields}
-    return classes[name](**kwargs)
+    unknown = sorted(set(params) - fields)
+    if unknown:
+        raise ValueError(f"unknown {name} parameters {unknown}; valid: {', '.join(sorted(fields))}")
+    return classes[name](**params)

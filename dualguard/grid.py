@@ -45,6 +45,15 @@ class GridSpec:
                 f"GridSpec axes disagree: lo {len(self.lo)}, spacing {len(self.spacing)}, "
                 f"shape {len(self.shape)}, periodic {len(self.periodic)}"
             )
+        if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in self.shape):
+            raise ValueError(f"GridSpec.shape must be integers, got {self.shape!r}")
+        if not all(isinstance(p, (bool, np.bool_)) for p in self.periodic):
+            raise ValueError(f"GridSpec.periodic must be booleans, got {self.periodic!r}")
+        # Stored as plain tuples of Python numbers: the spec is static (hashed by jit).
+        object.__setattr__(self, "lo", tuple(float(v) for v in self.lo))
+        object.__setattr__(self, "spacing", tuple(float(v) for v in self.spacing))
+        object.__setattr__(self, "shape", tuple(int(v) for v in self.shape))
+        object.__setattr__(self, "periodic", tuple(bool(p) for p in self.periodic))
         for a in range(n):
             if not math.isfinite(self.lo[a]):
                 raise ValueError(f"GridSpec.lo[{a}] must be finite, got {self.lo[a]!r}")
@@ -293,15 +302,21 @@ class GridField:
 
     def lookup(self, x) -> jax.Array:
         """Interpolates at ``x (..., ndim)``; returns ``(..., C)``."""
-        x = jnp.asarray(x, jnp.float32)
-        if x.shape[-1] != self.spec.ndim:
-            raise ValueError(f"query points have last axis {x.shape[-1]}, grid has {self.spec.ndim} dims")
+        x = _query_points(x, self.spec.ndim)
         return jnp.stack(self.lookup_parts([x[..., a] for a in range(self.spec.ndim)]), -1)
 
     def node_values(self) -> np.ndarray:
         """The node values ``(*spec.shape, C)`` as numpy (without the periodic padding)."""
         full = np.asarray(self.table).reshape(self.padded_shape + (self.channels,))
         return full[tuple(slice(0, n) for n in self.spec.shape)]
+
+
+def _query_points(x, ndim: int) -> jax.Array:
+    """``x (..., ndim)`` as float32, or a ValueError naming the mismatch."""
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim == 0 or x.shape[-1] != ndim:
+        raise ValueError(f"query points have last axis {x.shape[-1] if x.ndim else None}, grid has {ndim} dims")
+    return x
 
 
 def node_gradient(spec: GridSpec, values: np.ndarray) -> np.ndarray:
@@ -371,7 +386,7 @@ class ValueGrid:
 
     def value(self, x) -> jax.Array:
         """``V`` at ``x (..., ndim)``; shape ``(...)``."""
-        x = jnp.asarray(x, jnp.float32)
+        x = _query_points(x, self.spec.ndim)
         return self.value_parts([x[..., a] for a in range(self.spec.ndim)])
 
     def value_and_grad(self, x) -> tuple[jax.Array, jax.Array]:

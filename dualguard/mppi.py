@@ -97,6 +97,14 @@ class MPPIConfig:
 
     def __post_init__(self):
         nu = self.model.nu
+        # Stored as tuples of floats so the config stays hashable (a static jit argument).
+        for name in ("noise_std", "initial_control"):
+            value = getattr(self, name)
+            if value is not None:
+                try:
+                    object.__setattr__(self, name, tuple(float(v) for v in value))
+                except (TypeError, ValueError):
+                    raise ValueError(f"{name} must be {nu} numbers, got {value!r}") from None
         if not isinstance(self.samples, int) or self.samples < 1:
             raise ValueError(f"samples must be a positive integer, got {self.samples!r}")
         if not isinstance(self.horizon, int) or self.horizon < 1:
@@ -231,7 +239,8 @@ class PlanInfo:
         nominal: ``(H, nu)`` the optimised sequence before shifting (``nominal[0]`` is
             ``u`` before the output filter).
         value: ``()`` ``V(x)`` at the current state (NaN-free; outside the grid is unsafe).
-        state_ok: ``()`` the input state was finite.
+        state_ok: ``()`` the input state was finite (if not, ``u`` is the warm start's
+            control, neither filtered nor repaired).
         finite_samples: ``()`` number of samples with a finite cost.
     """
 
@@ -402,9 +411,12 @@ def softmax_weights(costs: jax.Array, temperature: float) -> tuple[jax.Array, ja
     return jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 0.0), jnp.sum(finite)
 
 
-def check_inputs(config: MPPIConfig, state: PlannerState, x, guard, task, switches=None) -> None:
+def check_inputs(config: MPPIConfig, state: PlannerState, x, guard, task, switches=None, noise=None) -> None:
     """Shape checks at trace time (shapes are static, so this never runs inside a kernel)."""
     nx, nu, h = config.model.nx, config.model.nu, config.horizon
+    if noise is not None and jnp.shape(noise) != (config.samples, h, nu):
+        raise ValueError(f"noise must have shape (samples, horizon, nu) = {(config.samples, h, nu)}, "
+                         f"got {jnp.shape(noise)}")
     if jnp.shape(x) != (nx,):
         raise ValueError(f"state x must have shape ({nx},), got {jnp.shape(x)}")
     if state.nominal.shape != (h, nu):
@@ -479,7 +491,7 @@ def control_to_host_options() -> dict:
 
 def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None):
     """:func:`plan` with given perturbations ``noise (K, H, nu)`` (for reference tests)."""
-    check_inputs(config, state, x, guard, task, switches)
+    check_inputs(config, state, x, guard, task, switches, noise)
     model = config.model
     x = jnp.asarray(x, jnp.float32)
     lo, hi = (jnp.asarray(b) for b in model.control_bounds())
@@ -489,6 +501,7 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     averaged = jnp.einsum("k,khu->hu", weights, out.controls)
     nominal = jnp.clip(jnp.where(finite > 0, averaged, state.nominal), lo, hi)
     u = nominal[0]
+    planned = u
     changed = jnp.zeros((), bool)
     shield = config.cost_source == "shield" if switches is None else switches.source("shield")
     if config.repair_steps and (switches is not None or shield):
@@ -500,6 +513,10 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
         if switches is not None:
             active = active & (switches.filter_output[0] > 0)
         u, changed = jnp.where(active, filtered_u, u), changed | active
+    # A non-finite state tells the filters nothing (its value is the outside value, its
+    # gradient zero, so u*_safe would be an arbitrary corner of the control box): keep
+    # the warm start's control, which every sample's non-finite cost left in place.
+    u, changed = jnp.where(state_ok, u, planned), changed & state_ok
     value = guard.value(x) if guard is not None else jnp.zeros((), jnp.float32)
     shifted = jnp.concatenate([nominal[1:], nominal[-1:]], axis=0)
     fraction = jnp.sum(out.filtered_steps) / (config.samples * config.horizon)

@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dualguard import mppi
-from dualguard.cache import cached_value_file
+from dualguard.cache import cached_path, cached_value_file
 from dualguard.dynamics import KinematicBicycle
 from dualguard.grid import GridField, GridSpec, ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
-from dualguard.track import CarEnvelope, Track, load_track
+from dualguard.track import Track, load_track
 from dualguard.value_file import ValueFile, fingerprint, load_value_file
 
 OUTSIDE_CENTER_DISTANCE = 10.0
@@ -51,10 +51,6 @@ class Footprint:
 
     def center_parts(self, x):
         return (x[0] + self.offset * jnp.cos(x[2]), x[1] + self.offset * jnp.sin(x[2]))
-
-    def envelope(self, model: KinematicBicycle) -> CarEnvelope:
-        return CarEnvelope(wheelbase=model.wheelbase, max_steer=max(abs(s) for s in model.steer_range),
-                           footprint_radius=self.radius, footprint_offset=self.offset)
 
 
 @jax.tree_util.register_dataclass
@@ -99,6 +95,10 @@ def track_field(track: Track, spec2d: GridSpec) -> GridField:
     return GridField.from_channels(spec2d, values, outside=(-1.0, OUTSIDE_CENTER_DISTANCE))
 
 
+# The HJ solve keeps about ten float32 copies of the grid: 64 M cells take some 2.5 GB.
+MAX_BRT_CELLS = 64_000_000
+
+
 def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin: float = 0.4) -> GridSpec:
     """The BRT grid: the track's bounding box plus ``margin``, ``resolution`` metres, theta periodic."""
     if not (math.isfinite(resolution) and resolution > 0):
@@ -108,6 +108,11 @@ def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin:
     lo = track.bounds[0] - margin
     hi = track.bounds[1] + margin
     shape = tuple(int(math.ceil((h - l) / resolution)) + 1 for l, h in zip(lo, hi))
+    cells = shape[0] * shape[1] * headings
+    if cells > MAX_BRT_CELLS:
+        raise ValueError(f"a BRT of {track.name} at {resolution:g} m and {headings} headings would have "
+                         f"{shape[0]} x {shape[1]} x {headings} = {cells:,} cells, more than {MAX_BRT_CELLS:,}; "
+                         f"use a coarser resolution or fewer headings")
     hi = lo + resolution * (np.asarray(shape) - 1)
     return GridSpec.from_bounds((lo[0], lo[1], -math.pi), (hi[0], hi[1], math.pi), shape + (headings,),
                                 (False, False, True))
@@ -180,6 +185,7 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
     """The cached BRT of ``track`` (built if missing or stale when ``build``, else refused)."""
     recipe = settings.recipe(track)
     if not build:
+        path = path if path is not None else cached_path(f"brt-{track.name}", recipe)
         return load_value_file(path, expected_fingerprint=fingerprint_of(track, settings),
                                rebuild_hint=rebuild_hint(track, settings))
 
@@ -191,10 +197,13 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
 
 
 def default_planner(model: KinematicBicycle = KinematicBicycle(), **overrides) -> mppi.MPPIConfig:
-    """Planner settings for racing (the paper's 1000 samples x 100 steps at 50 Hz)."""
+    """Planner settings for racing (the paper's 1000 samples x 100 steps at 50 Hz); the warm
+    start is 1 m/s straight ahead, moved into the model's control box if that lies outside it."""
+    lo, hi = model.control_bounds()
+    start = tuple(float(v) for v in np.clip((1.0, 0.0), lo, hi))
     settings = dict(model=model, samples=1000, horizon=100, dt=0.02, temperature=0.5, noise_std=(0.25, 0.3),
                     filter_threshold=0.06, penalty=500.0, shield_weight=500.0, shield_gamma=0.2,
-                    initial_control=(1.0, 0.0))
+                    initial_control=start)
     settings.update(overrides)
     return mppi.MPPIConfig(**settings)
 

@@ -35,8 +35,11 @@ class SolverConfig:
         tolerance: converged once ``max |V(t - chunk) - V(t)| < tolerance`` (value units,
             metres) over the watched nodes (outside the failure set with ``|V| < band``)
             and no node changed sign over the chunk.
-        band: value band around the zero level watched for convergence (metres); keep
-            the filter threshold inside it.
+        band: value band around the zero level watched for convergence (metres). Values
+            further from the zero level keep creeping down after it settles; on rc_lab a
+            band of 0.15 or 0.3 did not converge within 15 s, while V where the filter
+            acts (up to 0.124) moved by at most 0.02 between the 2 s and the 15 s solve
+            (docs/benchmarks.md, "BRT").
         max_horizon: give up (converged = False) after this many seconds.
         cfl: CFL number of the explicit time integration.
     """

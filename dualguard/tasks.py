@@ -57,11 +57,13 @@ class NavigationTask:
     def create(cls, goal, obstacles, **weights) -> "NavigationTask":
         """``goal (2,)``; ``obstacles (n_obs, 3)`` rows ``(x, y, r)``; validates shapes and values."""
         goal = np.asarray(goal, np.float64)
-        obstacles = np.asarray(obstacles, np.float64).reshape(-1, 3) if np.size(obstacles) else np.zeros((0, 3))
+        obstacles = np.asarray(obstacles, np.float64)
         if goal.shape != (2,) or not np.all(np.isfinite(goal)):
             raise ValueError(f"goal must be 2 finite numbers, got {goal.tolist()}")
-        if obstacles.shape[0] == 0:
+        if obstacles.size == 0:
             raise ValueError("NavigationTask needs at least one obstacle")
+        if obstacles.ndim != 2 or obstacles.shape[1] != 3:
+            raise ValueError(f"obstacles must have shape (n_obs, 3), rows (x, y, r); got {obstacles.shape}")
         if not np.all(np.isfinite(obstacles)) or np.any(obstacles[:, 2] <= 0):
             raise ValueError("obstacles must be finite (x, y, r) rows with r > 0")
         arena = weights.pop("arena", None)

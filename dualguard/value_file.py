@@ -14,6 +14,8 @@ import dataclasses
 import hashlib
 import json
 import pathlib
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -21,6 +23,11 @@ from dualguard.files import atomic_write_bytes, canonical_json
 from dualguard.grid import GridSpec, ValueGrid
 
 FORMAT_VERSION = 1
+
+
+# What reading a damaged or foreign .npz can raise (a truncated zip, a bad CRC, a broken
+# deflate stream, a member that is not an array).
+_READ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
 class StaleValueFileError(ValueError):
@@ -95,7 +102,7 @@ def load_value_file(path, expected_fingerprint: str | None = None, rebuild_hint:
             stored_fp = str(z["fingerprint"])
             digest = str(z["values_sha256"])
             outside = float(z["outside_value"]) if "outside_value" in z.files else None
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as err:
+    except _READ_ERRORS as err:
         raise ValueError(f"{path}: not a readable dualguard value file ({err})") from err
     if version != FORMAT_VERSION:
         raise ValueError(f"{path}: format version {version}, this dualguard reads {FORMAT_VERSION}")
@@ -133,10 +140,8 @@ def load_external_grid(path) -> ValueGrid:
                 raise ValueError(f"needs arrays values, x, y, theta; missing {sorted(missing)}")
             values = np.asarray(z["values"], np.float64)
             axes = [np.asarray(z[k], np.float64).ravel() for k in ("x", "y", "theta")]
-    except (OSError, EOFError) as err:
-        raise ValueError(f"{path}: unreadable ({err})") from err
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from err
+    except _READ_ERRORS as err:
+        raise ValueError(f"{path}: not a readable value grid ({err})") from err
     theta = axes[2]
     if theta.size >= 2 and np.isclose(theta[-1] - theta[0], 2 * np.pi):
         theta = theta[:-1]

@@ -72,6 +72,9 @@ def test_params_round_trip():
         (dict(disturbance_max=(0.1,)), "disturbance_max"),
         (dict(disturbance_max=(0.1, float("nan"))), "disturbance_max"),
         (dict(integrator="midpoint"), "integrator"),
+        (dict(speed_range=(0.7,)), "speed_range needs 2 entries"),
+        (dict(disturbance_max=0.1), "disturbance_max must be 2 numbers"),
+        (dict(wheelbase="0.3"), "wheelbase must be a number"),
     ],
 )
 def test_bad_bicycle_parameters(kwargs, message):
@@ -82,3 +85,8 @@ def test_bad_bicycle_parameters(kwargs, message):
 def test_unknown_model_name():
     with pytest.raises(ValueError, match="valid: DubinsCar, KinematicBicycle"):
         model_from_params({"model": "Unicycle"})
+
+
+def test_unknown_parameter_is_refused_not_dropped():
+    with pytest.raises(ValueError, match=r"unknown KinematicBicycle parameters \['wheelbase_m'\]"):
+        model_from_params({"model": "KinematicBicycle", "wheelbase_m": 0.5})

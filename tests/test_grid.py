@@ -114,6 +114,8 @@ def test_two_dimensional_field_with_channels():
         (lambda s: ValueGrid.from_values(s, np.zeros(s.shape), outside_value=0.5), "negative"),
         (lambda s: GridSpec((0.0,), (0.0,), (4,), (False,)), "spacing"),
         (lambda s: GridSpec((0.0, 0.0), (1.0,), (4, 4), (False, False)), "disagree"),
+        (lambda s: GridSpec((0.0, 0.0), (1.0, 1.0), (10.7, 5), (False, False)), "shape must be integers"),
+        (lambda s: GridSpec((0.0,), (1.0,), (5,), ("no",)), "periodic must be booleans"),
     ],
 )
 def test_bad_grids(build, message):
@@ -126,3 +128,6 @@ def test_query_dimension_mismatch(grid):
     _, _, vg = grid
     with pytest.raises(ValueError, match="last axis 2"):
         vg.value_and_grad(jnp.zeros((5, 2)))
+    for wrong in (jnp.zeros(2), jnp.zeros((5, 4))):
+        with pytest.raises(ValueError, match=f"last axis {wrong.shape[-1]}, grid has 3 dims"):
+            vg.value(wrong)

@@ -169,14 +169,17 @@ def test_timed_plan_chains_the_state(problem):
     np.testing.assert_array_equal(np.asarray(timed.state.key), np.asarray(state.key))
 
 
-def test_nan_state_is_flagged_and_control_stays_finite(problem):
-    base, guard, task, _ = problem
-    cfg = controller_config("dualguard", base)
-    state = mppi.init(cfg, jax.random.PRNGKey(0))
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_nan_state_is_flagged_and_keeps_the_warm_start(problem, name):
+    """No filter or repair acts on a state it knows nothing about: its value is the
+    outside value and its gradient zero, which would pick a corner of the control box."""
+    base, guard, task, x0 = problem
+    cfg = controller_config(name, base)
+    state, _, _ = mppi.plan(cfg, mppi.init(cfg, jax.random.PRNGKey(0)), x0, guard, task)
     _, u, info = mppi.plan(cfg, state, jnp.array([np.nan, 0.0, 0.0]), guard, task)
-    assert not bool(info.state_ok)
+    assert not bool(info.state_ok) and not bool(info.output_filtered)
     assert int(info.finite_samples) == 0
-    assert np.all(np.isfinite(np.asarray(u)))
+    np.testing.assert_array_equal(np.asarray(u), np.asarray(state.nominal[0]))
 
 
 def test_weights_ignore_non_finite_costs():
@@ -209,6 +212,20 @@ def test_bad_inputs_raise_clear_errors(problem):
         base.with_(initial_control=(3.0, 0.0))
     with pytest.raises(ValueError, match="block must be a power of two"):
         base.with_(block=24)
+    with pytest.raises(ValueError, match=r"noise must have shape \(samples, horizon, nu\)"):
+        mppi.plan_with_noise(cfg, state, x0, guard, task, jnp.zeros((cfg.samples // 2, cfg.horizon, 2)))
+    with pytest.raises(ValueError, match=r"obstacles must have shape \(n_obs, 3\)"):
+        NavigationTask.create((0.0, 0.0), np.ones((3, 2)))
+
+
+def test_config_given_lists_stays_hashable(problem):
+    """Configs are static jit arguments: lists and NumPy numbers are stored as tuples of floats."""
+    base, guard, task, x0 = problem
+    model = type(base.model)(**{k: (list(v) if isinstance(v, tuple) else v)
+                                for k, v in base.model.params().items() if k != "model"})
+    cfg = base.with_(model=model, noise_std=list(base.noise_std), initial_control=np.asarray(base.initial_control))
+    assert cfg == base and hash(cfg) == hash(base)
+    jax.jit(mppi.plan, static_argnums=0)(cfg, mppi.init(cfg, jax.random.PRNGKey(0)), x0, guard, task)
 
 
 def test_samples_per_program_default_to_the_sample_filter(problem):

@@ -13,7 +13,8 @@ from dualguard import racing
 from dualguard.dynamics import KinematicBicycle
 from dualguard.reach import SolverConfig
 from dualguard.track import load_track, signed_distance
-from dualguard.value_file import StaleValueFileError
+from dualguard.cache import cached_path
+from dualguard.value_file import StaleValueFileError, save_value_file
 from tools.cli import main
 
 COARSE = racing.BrtSettings(resolution=0.1, headings=32)
@@ -91,10 +92,28 @@ def test_stale_file_is_refused_with_both_fingerprints(tmp_path, monkeypatch):
     msg = str(err.value)
     assert racing.fingerprint_of(track, COARSE) in msg and racing.fingerprint_of(track, other) in msg
     assert "dualguard brt oval" in msg
-    # the brt command rebuilds a stale file, saying why
+    # a stale file the caller named is rebuilt only when asked, saying why
+    with pytest.raises(StaleValueFileError, match="pass --rebuild"):
+        racing.track_brt(track, other, path=path, progress=False, log=lambda m: None)
     messages = []
-    racing.track_brt(track, other, path=path, progress=False, log=messages.append)
+    racing.track_brt(track, other, path=path, rebuild=True, progress=False, log=messages.append)
     assert any("does not match" in m for m in messages)
+
+
+def test_without_building_the_cached_brt_is_read_or_the_fix_named(oval, tmp_path, monkeypatch):
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path))
+    track, grid, info = oval
+    with pytest.raises(FileNotFoundError, match="dualguard brt oval"):
+        racing.track_brt(track, COARSE, build=False)
+    save_value_file(cached_path(f"brt-{track.name}", COARSE.recipe(track)), grid, COARSE.recipe(track), info)
+    vf = racing.track_brt(track, COARSE, build=False)
+    assert vf.fingerprint == racing.fingerprint_of(track, COARSE)
+    np.testing.assert_array_equal(vf.grid.values(), grid.values())
+
+
+def test_a_grid_too_large_to_solve_is_refused_with_its_size():
+    with pytest.raises(ValueError, match=r"oval at 0.001 m and 64 headings would have .* cells, more than"):
+        racing.brt_grid(load_track("oval"), resolution=0.001)
 
 
 def test_brt_command_reports_and_reuses(tmp_path, monkeypatch, capsys):

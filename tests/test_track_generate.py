@@ -70,6 +70,11 @@ def test_resample_closed_circle():
     np.testing.assert_allclose(vals[:, 1], 0.5 + 0.1 * np.sin(phi), atol=1e-4)
     with pytest.raises(TrackError, match="coincide"):
         resample_closed(np.array([[0, 0], [1, 0], [1, 0], [0, 1]]), 0.05)
+    with pytest.raises(TrackError, match="loop.csv: a 3.414 m loop at 1e-06 m spacing would have"):
+        resample_closed(np.array([[0, 0], [1, 0], [0, 1]]), 1e-6, source="loop.csv")
+    for spacing in (0.0, float("nan")):
+        with pytest.raises(TrackError, match="loop.csv: resampling spacing must be positive"):
+            resample_closed(np.array([[0, 0], [1, 0], [0, 1]]), spacing, source="loop.csv")
 
 
 def test_closed_path_builds_exact_corners():

@@ -21,7 +21,7 @@ from dualguard.track import (
     signed_distance,
     track_names,
 )
-from dualguard.track.geometry import _closed, _first_crossing
+from dualguard.track.geometry import _closed, _first_crossing, name_from_stem
 
 
 def circle(radius: float, n: int = 200, cw: bool = False) -> np.ndarray:
@@ -100,6 +100,13 @@ def test_invalid_inputs(kwargs, match):
     with pytest.raises(TrackError, match=match) as e:
         Track("bad", source="bad.json", **kwargs)
     assert str(e.value).startswith("bad.json: ")
+
+
+@pytest.mark.parametrize("name", ["../escaped", "a/b", ".hidden", "", "my track"])
+def test_track_names_name_files_so_no_paths(name):
+    with pytest.raises(TrackError, match="the track name must be letters, digits"):
+        Track(name, circle(2, 16), np.full(16, .5), np.full(16, .5), source="bad.json")
+    assert Track(name_from_stem(name or "."), circle(2, 16), np.full(16, .5), np.full(16, .5)).name
 
 
 def test_self_crossing_centre_line():

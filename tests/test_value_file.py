@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from dualguard.cache import cached_value_file
+from dualguard.cache import cached_path, cached_value_file
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.value_file import (StaleValueFileError, fingerprint, load_external_grid, load_value_file,
                                   save_value_file)
@@ -63,6 +63,45 @@ def test_corrupted_and_missing_files(tmp_path):
         load_value_file(path)
 
 
+def _damaged_copies(path, tmp_path):
+    """``path`` cut short, and with one byte of a stored member flipped (a bad CRC)."""
+    data = path.read_bytes()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(data[: len(data) // 2])
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0xFF
+    bad_crc = tmp_path / "bad_crc.npz"
+    bad_crc.write_bytes(bytes(flipped))
+    return cut, bad_crc
+
+
+def test_truncated_and_damaged_files_name_the_file(tmp_path):
+    path = tmp_path / "v.npz"
+    save_value_file(path, _grid(), RECIPE)
+    for damaged in _damaged_copies(path, tmp_path):
+        with pytest.raises(ValueError, match="not a readable dualguard value file") as err:
+            load_value_file(damaged)
+        assert str(damaged) in str(err.value)
+    ext = tmp_path / "ext.npz"
+    np.savez(ext, values=np.zeros((9, 7, 8)), x=np.linspace(-1, 1, 9), y=np.linspace(-1, 1, 7),
+             theta=np.linspace(-math.pi, math.pi, 8, endpoint=False))
+    for damaged in _damaged_copies(ext, tmp_path):
+        with pytest.raises(ValueError, match="not a readable value grid") as err:
+            load_external_grid(damaged)
+        assert str(damaged) in str(err.value)
+
+
+def test_cache_rebuilds_a_truncated_file(tmp_path, monkeypatch):
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path))
+    path = cached_path("t", RECIPE)
+    save_value_file(path, _grid(), RECIPE)
+    path.write_bytes(path.read_bytes()[:100])
+    messages = []
+    vf = cached_value_file("t", RECIPE, lambda: (_grid(3), {}), log=messages.append)
+    assert "rebuilding" in messages[0] and str(path) in messages[0]
+    np.testing.assert_allclose(vf.grid.values(), _grid(3).values(), atol=1e-6)
+
+
 def test_cache_reuses_matching_and_rebuilds_stale(tmp_path, monkeypatch):
     monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path))
     builds = []
@@ -78,10 +117,22 @@ def test_cache_reuses_matching_and_rebuilds_stale(tmp_path, monkeypatch):
     assert len(builds) == 2 and c.fingerprint != a.fingerprint
     explicit = tmp_path / "explicit.npz"
     cached_value_file("t", RECIPE, build, path=explicit, log=lambda m: None)
+    with pytest.raises(StaleValueFileError, match="pass --rebuild"):
+        cached_value_file("t", dict(RECIPE, failure="third"), build, path=explicit, log=lambda m: None)
+    assert len(builds) == 3 and load_value_file(explicit).fingerprint == fingerprint(RECIPE)
     messages = []
-    cached_value_file("t", dict(RECIPE, failure="third"), build, path=explicit, log=messages.append)
+    cached_value_file("t", dict(RECIPE, failure="third"), build, path=explicit, rebuild=True, log=messages.append)
     assert len(builds) == 4 and "does not match" in messages[0]
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_an_explicit_file_that_is_not_a_value_file_is_never_overwritten(tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    for rebuild in (False, True):
+        with pytest.raises(ValueError, match="refusing to overwrite"):
+            cached_value_file("t", RECIPE, lambda: (_grid(), {}), path=notes, rebuild=rebuild, log=lambda m: None)
+    assert notes.read_text() == "my notes"
 
 
 def test_external_grid(tmp_path):

@@ -15,6 +15,8 @@ from dualguard.track.geometry import (DEFAULT_MARGIN, MIN_POINTS, Track, TrackEr
                                       vertex_frames)
 
 DEFAULT_SPACING = 0.05
+# Most points a resampled centre line may have (a 20 km loop at 10 cm).
+MAX_POINTS = 200_000
 
 
 def _solve_cyclic_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray,
@@ -83,7 +85,11 @@ def resample_closed(points: np.ndarray, spacing: float = DEFAULT_SPACING, values
     if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3:
         raise TrackError(f"{source}: need at least 3 points of shape (K, 2) to spline, got {p.shape}")
     if not (math.isfinite(spacing) and spacing > 0):
-        raise ValueError(f"spacing must be positive, got {spacing!r}")
+        raise TrackError(f"{source}: resampling spacing must be positive, got {spacing!r}")
+    length = float(np.sum(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)))
+    if length / spacing > MAX_POINTS:
+        raise TrackError(f"{source}: a {length:.4g} m loop at {spacing:g} m spacing would have "
+                         f"{length / spacing:,.0f} points, more than {MAX_POINTS:,}; use a larger spacing")
     v = np.zeros((len(p), 0)) if values is None else np.asarray(values, np.float64).reshape(len(p), -1)
     if not (np.isfinite(p).all() and np.isfinite(v).all()):
         raise TrackError(f"{source}: points or values contain NaN or inf")

@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import hashlib
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,8 @@ _RASTER_CHUNK = 16384
 _RUN = 16
 _PAIR_BATCH = 2048
 _FAR = 1.0e6
+# A track name becomes part of file names (exports, the BRT cache), so no paths in it.
+_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
 
 class TrackError(ValueError):
@@ -280,6 +283,12 @@ def _closed(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return points, np.roll(points, -1, axis=0)
 
 
+def name_from_stem(stem: str) -> str:
+    """A valid track name made from a file stem: other characters become ``_``."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", stem).lstrip(".")
+    return name or "track"
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Track:
     """A validated closed track (host side, float64, immutable).
@@ -307,8 +316,9 @@ class Track:
 
     def __post_init__(self):
         src = self.source or f"track {self.name!r}"
-        if not isinstance(self.name, str) or not self.name:
-            raise TrackError(f"{src}: the track name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
+            raise TrackError(f"{src}: the track name must be letters, digits, '_', '-' or '.', not starting "
+                             f"with '.' (it names files), got {self.name!r}")
         try:
             c = np.array(self.centerline, dtype=np.float64)
             wl = np.array(self.width_left, dtype=np.float64)

@@ -25,7 +25,7 @@ import numpy as np
 
 from dualguard.files import atomic_write_bytes
 from dualguard.track.generate import resample_closed
-from dualguard.track.geometry import Track, TrackError
+from dualguard.track.geometry import Track, TrackError, name_from_stem
 
 CsvFormat = Literal["auto", "tum", "xy"]
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
@@ -123,7 +123,7 @@ def read_csv(path: str | os.PathLike, *, format: CsvFormat = "auto", scale: floa
         if (w <= 0).any():
             i = int(np.argmax(w <= 0))
             raise TrackError(f"{path}:{lines[i]}: the {label} width must be positive, got {w[i] / scale:g}")
-    name = name or path.stem
+    name = name or name_from_stem(path.stem)
     try:
         if spacing is not None:
             xy_r, w = resample_closed(xy, spacing, np.stack([wl, wr], axis=1), source=str(path))

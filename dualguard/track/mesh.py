@@ -9,7 +9,7 @@ import numpy as np
 import trimesh
 
 from dualguard.track.generate import DEFAULT_SPACING, _straightest_index, resample_closed
-from dualguard.track.geometry import Track, TrackError, vertex_frames
+from dualguard.track.geometry import Track, TrackError, name_from_stem, vertex_frames
 
 
 def surface_mesh(track: Track) -> trimesh.Trimesh:
@@ -202,7 +202,7 @@ def track_from_mesh(mesh_or_path: trimesh.Trimesh | str | os.PathLike, *, name: 
     """
     is_path = not isinstance(mesh_or_path, trimesh.Trimesh)
     source = str(mesh_or_path) if is_path else "mesh"
-    name = name or (pathlib.Path(mesh_or_path).stem if is_path else "mesh")
+    name = name or (name_from_stem(pathlib.Path(mesh_or_path).stem) if is_path else "mesh")
     verts, faces = _weld(_load(mesh_or_path, source))
     loops = [verts[lp, :2] for lp in _boundary_loops(verts, faces, source)]
     loops.sort(key=lambda lp: -abs(_area(lp)))

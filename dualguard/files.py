@@ -21,21 +21,55 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, parents: bool = Fal
         parents: create missing folders (else a missing folder is a FileNotFoundError).
     """
     path = pathlib.Path(path)
-    if parents:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = _write_temporary(path, data, parents)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_many(files: dict[pathlib.Path, bytes], parents: bool = False) -> list[pathlib.Path]:
+    """Writes a set of files: every one to a temporary file first, then all renamed into place.
+
+    A failure while writing (a full disk, a folder that cannot be written) leaves every
+    target as it was, so a set of results is never a mix of an old run's files and a new
+    one's; only the final renames, which do not write data, come after the first change.
+    """
+    for path in files:
+        if pathlib.Path(path).is_dir():
+            raise IsADirectoryError(f"cannot write {path}: a folder of that name is in the way")
+    temporaries = {}
+    try:
+        for path, data in files.items():
+            temporaries[pathlib.Path(path)] = _write_temporary(pathlib.Path(path), data, parents)
+        for path, tmp in temporaries.items():
+            os.replace(tmp, path)
+    finally:
+        for tmp in temporaries.values():
+            tmp.unlink(missing_ok=True)
+    return list(temporaries)
+
+
+def _write_temporary(path: pathlib.Path, data: bytes, parents: bool) -> pathlib.Path:
+    """``data`` in a new temporary file beside ``path`` (synced, with the umask's mode)."""
+    try:
+        if parents:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise OSError(err.errno, f"cannot write {path} ({err.strerror})") from err
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        os.unlink(tmp)
         raise
-    return path
+    return pathlib.Path(tmp)
 
 
 def _umask() -> int:

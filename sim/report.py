@@ -1,7 +1,8 @@
 """Evaluation outputs: summary.json / summary.csv, details.npz, trajectories.png, table.png.
 
-Every file is written to a temporary name and renamed, so a failed or interrupted run
-never leaves half-written results next to complete ones.
+Every file is rendered first and written to a temporary name, and only then are all
+renamed into place, so a failed or interrupted run never leaves half-written results,
+nor a mix of an earlier run's files and its own.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import pathlib
 import numpy as np
 
 from dualguard import controllers
-from dualguard.files import atomic_write_bytes, finite_or_none
+from dualguard.files import atomic_write_many, finite_or_none
 from sim.evaluate import TABLE_FIELDS, EvalResult
 
 REQUIRED_FILES = ("summary.json", "summary.csv", "details.npz", "trajectories.png", "table.png")
@@ -32,24 +33,19 @@ PAPER = {
 
 
 def write_outputs(result: EvalResult, out_dir: pathlib.Path, provenance: dict) -> list[pathlib.Path]:
-    """Writes every output file of ``result`` into ``out_dir``; returns their paths."""
+    """Writes every output file of ``result`` into ``out_dir`` (all or none); returns their paths."""
     out_dir = pathlib.Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     summary = dict(result.summary, config=provenance)
-    paths = []
-    paths.append(_write(out_dir / "summary.json", (json.dumps(finite_or_none(summary), indent=2) + "\n").encode()))
-    paths.append(_write(out_dir / "summary.csv", summary_csv(result.summary).encode()))
     buf = io.BytesIO()
     np.savez_compressed(buf, **result.details, provenance=np.array(json.dumps(finite_or_none(provenance))))
-    paths.append(_write(out_dir / "details.npz", buf.getvalue()))
-    paths.append(_write(out_dir / "trajectories.png", trajectories_png(result)))
-    paths.append(_write(out_dir / "table.png", table_png(result.summary)))
-    return paths
-
-
-def _write(path: pathlib.Path, data: bytes) -> pathlib.Path:
-    atomic_write_bytes(path, data)
-    return path
+    files = {
+        "summary.json": (json.dumps(finite_or_none(summary), indent=2) + "\n").encode(),
+        "summary.csv": summary_csv(result.summary).encode(),
+        "details.npz": buf.getvalue(),
+        "trajectories.png": trajectories_png(result),
+        "table.png": table_png(result.summary),
+    }
+    return atomic_write_many({out_dir / name: data for name, data in files.items()}, parents=True)
 
 
 def summary_csv(summary: dict) -> str:

@@ -138,3 +138,8 @@ def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, ca
         assert json.loads(str(d["provenance"]))["options"]["track"] == "oval"
     for name in ("trajectories.png", "table.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a folder holding a run is refused before any work, and so is a file
+    before = (out / "summary.json").read_bytes()
+    assert main(args) == 2 and "not empty; pass --force" in capsys.readouterr().err
+    assert (out / "summary.json").read_bytes() == before
+    assert main(args[:-1] + [str(out / "summary.csv")]) == 2 and "is a file" in capsys.readouterr().err

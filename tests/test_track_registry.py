@@ -7,6 +7,7 @@ import pytest
 
 from dualguard.track import DEFAULT_TRACK, CarEnvelope, load_track, track_names, tracks_dir
 from dualguard.track.plot import plot_track, save_figure
+from tools.common import CommandError
 from tools.track_tool import TrackExport, TrackImport, TrackNew, TrackShow, run, run_export, run_new, run_show
 
 
@@ -107,6 +108,12 @@ def test_commands(tmp_path, capsys):
     with pytest.raises(ValueError, match="file exists"):
         run_export(TrackExport(name="chicanes", out_dir=tmp_path, format="obj"))
     assert run_show(TrackShow(name="rc_lab", out=tmp_path / "plain.svg")) == 0
+    for bad, message in ((dict(headings=(float("nan"),)), "--headings must be finite"),
+                         (dict(resolution=1e-4), "more than 16,000,000"),
+                         (dict(resolution=0.0), "--resolution must be a positive"),
+                         (dict(out=tmp_path / "plain.svg" / "x.png"), "cannot write here")):
+        with pytest.raises(CommandError, match=message):
+            run_show(TrackShow(**dict(dict(name="oval", out=tmp_path / "s.png", brt=False), **bad)))
 
 
 def test_cli_help_comes_from_field_docstrings():

@@ -14,7 +14,7 @@ import tyro
 from dualguard import racing
 from dualguard.reach import SolverConfig
 from dualguard.track import DEFAULT_TRACK, load_track
-from tools.common import bicycle_with_disturbance, dumps, print_table
+from tools.common import bicycle_with_disturbance, check_writable, dumps, print_table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,7 +22,9 @@ class BrtCommand:
     """Build the failure set and the time-converged BRT of a track (kinematic bicycle,
     worst-case disturbance) and write the value file with its fingerprint. A cached file
     is reused only while its fingerprint matches (track geometry, car footprint, dynamics
-    bounds, disturbance, grid, solver); a stale one is rebuilt, saying why."""
+    bounds, disturbance, grid, solver); a stale one is rebuilt, saying why. A file named
+    with --out is the user's: another recipe's is replaced only with --rebuild, and
+    anything that is not a value file never."""
 
     name: tyro.conf.Positional[str] = DEFAULT_TRACK
     """Registered track name or a track file."""
@@ -31,7 +33,8 @@ class BrtCommand:
     headings: int = 64
     """Grid nodes in heading (periodic)."""
     out: pathlib.Path | None = None
-    """Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE)."""
+    """Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE); an
+    existing one of other settings is replaced only with --rebuild."""
     accuracy: Literal["low", "medium", "high", "very_high"] = "medium"
     """hj_reachability scheme."""
     pad: float = 0.0
@@ -39,7 +42,7 @@ class BrtCommand:
     disturbance: tuple[float, float] = (0.1, 0.1)
     """Bound on the disturbance velocities dx, dy (m/s) the BRT holds against."""
     rebuild: bool = False
-    """Solve again even if a matching file exists."""
+    """Solve again even if a matching file exists (and replace an --out file of other settings)."""
     json: bool = False
     """Print the report as JSON."""
 
@@ -52,6 +55,8 @@ class BrtCommand:
     def run(self) -> int:
         track = load_track(self.name)
         settings = self.settings()
+        if self.out is not None:
+            check_writable(self.out)
         log = (lambda m: print(m, file=sys.stderr)) if self.json else print
         vf = racing.track_brt(track, settings, path=self.out, rebuild=self.rebuild, progress=not self.json, log=log)
         report = dict(vf.info, fingerprint=vf.fingerprint, file=str(vf.path))

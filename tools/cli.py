@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                        config=(tyro.conf.OmitSubcommandPrefixes,))
     try:
         return int(command.run() or 0)
-    except (CommandError, ValueError, FileNotFoundError, RuntimeError) as err:
+    except (CommandError, ValueError, OSError, RuntimeError) as err:
         if os.environ.get("DUALGUARD_DEBUG"):
             raise
         print(f"dualguard: error: {err}", file=sys.stderr)

@@ -9,6 +9,7 @@ import pathlib
 import platform
 import statistics
 import sys
+import tempfile
 from typing import Iterable
 
 import numpy as np
@@ -19,6 +20,22 @@ from dualguard.files import finite_or_none
 
 class CommandError(Exception):
     """A user-facing failure: printed as one line, exit code 2."""
+
+
+def check_writable(path: pathlib.Path) -> pathlib.Path:
+    """Fails before any work, with a CommandError naming ``path``, unless a file can be
+    written there: its folder (created if missing) must take a temporary file, and
+    ``path`` itself must not be a folder. Returns ``path``."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        raise CommandError(f"{path}: is a folder, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(prefix=f".{path.name}.", suffix=".probe", dir=path.parent):
+            pass
+    except OSError as err:
+        raise CommandError(f"{path}: cannot write here ({err.strerror or err})") from None
+    return path
 
 
 def parse_threshold(text: str) -> float | None:

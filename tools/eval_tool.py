@@ -8,8 +8,10 @@ import pathlib
 import sys
 
 from dualguard import controllers, racing
+from dualguard.track import track_names
 from sim import evaluate, randomize, report
-from tools.common import bicycle_with_disturbance, device_description, parse_threshold, size_xla_cpu_pool, versions
+from tools.common import (CommandError, bicycle_with_disturbance, check_writable, device_description, parse_threshold,
+                          size_xla_cpu_pool, versions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +65,9 @@ class EvalCommand:
     distributed: bool = False
     """Join a multi-host JAX job first (jax.distributed.initialize, configured by its
     environment variables); the episodes are then sharded over every host's devices."""
+    force: bool = False
+    """Write into an --out folder that already holds files: an earlier run's results there
+    are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default),
     the process keeping all its cores. On the 2-core CPU one thread gives the lower
@@ -86,9 +91,13 @@ class EvalCommand:
                                                         gain_scale=self.gain, lag_tau=self.lag))
         out = self.out or pathlib.Path("results") / (
             f"eval-{pathlib.Path(self.track).stem}-{self.seed}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+        check_output_folder(out, self.force)
         result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr))
+        options = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()}
+        if self.track not in track_names():  # a track file: replayable from any folder
+            options["track"] = str(pathlib.Path(self.track).resolve())
         provenance = {
-            "options": {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()},
+            "options": options,
             "seed": self.seed, "threshold_used": result.planner.filter_threshold,
             "track": {"name": result.setup.track.name, "fingerprint": result.setup.track.fingerprint(),
                       "length_m": result.setup.track.length},
@@ -104,3 +113,19 @@ class EvalCommand:
         print(report.table_text(result.summary))
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
+
+
+def check_output_folder(out: pathlib.Path, force: bool) -> None:
+    """Refuses, before the run, an --out that is a file, a folder already holding files
+    (unless ``force``), an output name taken by something that is not a file, or a place
+    that cannot be written."""
+    out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"{out}: --out must be a folder, and this is a file")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise CommandError(f"{out}: folder is not empty; pass --force to replace the results in it "
+                           f"(other files are kept), or choose another --out")
+    for name in report.REQUIRED_FILES:
+        if (out / name).exists() and not (out / name).is_file():
+            raise CommandError(f"{out / name}: exists and is not a file; cannot write the {name} output")
+    check_writable(out / report.REQUIRED_FILES[0])

@@ -10,6 +10,7 @@ for the caller to print.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
 from typing import Callable, Literal
 
@@ -32,8 +33,11 @@ from dualguard.track import (
 )
 from dualguard.files import atomic_write_bytes
 from dualguard.track.io import MESH_SUFFIXES
+from tools.common import CommandError, check_writable
 
 BrtSlicesFn = Callable[[Track], dict]
+# Most nodes `track show` rasterises for the failure set (a few hundred MB of work arrays).
+MAX_RASTER_NODES = 16_000_000
 
 
 def _check_target(out: pathlib.Path, force: bool) -> pathlib.Path:
@@ -46,7 +50,7 @@ def _check_target(out: pathlib.Path, force: bool) -> pathlib.Path:
         raise TrackError(f"{out}: file exists; pass --force to overwrite")
     if not out.parent.is_dir():
         raise TrackError(f"{out.parent}: no such directory")
-    return given
+    return check_writable(given)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,12 +174,20 @@ def run_show(cfg: TrackShow, *, brt_slices_fn: BrtSlicesFn | None = None) -> int
       brt_slices_fn: optional hook, ``track -> {label: (xs (nx,), ys (ny,), values (nx,
         ny))}``, whose zero levels are drawn (e.g. BRT slices at a few headings).
     """
+    if not (math.isfinite(cfg.resolution) and cfg.resolution > 0):
+        raise CommandError(f"--resolution must be a positive number of metres, got {cfg.resolution!r}")
+    if not all(math.isfinite(h) for h in cfg.headings):
+        raise CommandError(f"--headings must be finite angles in degrees, got {cfg.headings!r}")
+    check_writable(cfg.out)
     track = load_track(cfg.name)
     failure = None
     if cfg.failure:
         lo, hi = track.bounds
         lo, hi = lo - 0.5, hi + 0.5
         shape = ((hi - lo) / cfg.resolution).astype(int) + 1
+        if int(np.prod(shape)) > MAX_RASTER_NODES:
+            raise CommandError(f"--resolution {cfg.resolution:g} m would shade {shape[0]} x {shape[1]} nodes, "
+                               f"more than {MAX_RASTER_NODES:,}; use a coarser one")
         grid = track.rasterize(lo, (cfg.resolution, cfg.resolution), shape)
         xs = lo[0] + cfg.resolution * np.arange(shape[0])
         ys = lo[1] + cfg.resolution * np.arange(shape[1])

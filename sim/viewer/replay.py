@@ -155,7 +155,10 @@ def load_replay(directory) -> Replay:
     track_name = (provenance.get("options") or {}).get("track")
     if not track_name:
         raise _fail(directory, "its provenance names no track (options.track)")
-    track = load_track(track_name)
+    try:
+        track = load_track(track_name)
+    except (ValueError, OSError) as err:
+        raise _fail(directory, f"cannot load the track it was run on ({err})") from None
     recorded = (provenance.get("track") or {}).get("fingerprint")
     if recorded and recorded != track.fingerprint():
         raise ValueError(f"{directory}: track {track_name!r} changed since the eval (fingerprint "

@@ -143,3 +143,16 @@ def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, ca
     assert main(args) == 2 and "not empty; pass --force" in capsys.readouterr().err
     assert (out / "summary.json").read_bytes() == before
     assert main(args[:-1] + [str(out / "summary.csv")]) == 2 and "is a file" in capsys.readouterr().err
+
+
+def test_eval_config_refuses_bad_settings():
+    from sim.evaluate import EvalConfig
+
+    for bad, message in ((dict(controllers=("dual_guard",)), "unknown controller 'dual_guard'"),
+                         (dict(episodes=0), "episodes must be a positive integer"),
+                         (dict(backend="triton"), "unknown backend 'triton'; valid: auto, scan")):
+        with pytest.raises(ValueError, match=message):
+            EvalConfig(**bad)
+    if jax.default_backend() != "gpu":
+        with pytest.raises(ValueError, match="backend 'pallas' needs a GPU"):
+            EvalConfig(backend="pallas")

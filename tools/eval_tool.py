@@ -54,7 +54,8 @@ class EvalCommand:
     time_limit: float | None = None
     """Seconds per episode (default 30 s per lap)."""
     backend: str = "auto"
-    """Rollout backend: auto (Pallas on a GPU, scan on a CPU), scan or pallas."""
+    """Rollout backend: auto (Pallas on a GPU, scan on a CPU), scan, pallas (GPU only) or
+    pallas_interpret (the Pallas kernel interpreted on any device; slow, for checks)."""
     resolution: float = 0.05
     """BRT grid spacing in x and y (metres)."""
     headings: int = 64

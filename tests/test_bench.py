@@ -48,6 +48,23 @@ def test_bench_planner_compares_blocks_on_the_kernel(cache, capsys):
     assert "--blocks takes powers of two, got 24" in capsys.readouterr().err
 
 
+
+@pytest.mark.parametrize("args, message", [
+    (["--repeats", "0"], "--repeats must be at least 1, got 0"),
+    (["--inner-steps", "-1"], "--inner-steps must be at least 0, got -1"),
+    (["--samples", "16", "0"], "--samples must be at least 1, got 0"),
+    (["--horizons", "0"], "--horizons must be at least 1, got 0"),
+    (["--horizons"], "--horizons needs at least one value"),
+])
+def test_bench_planner_refuses_bad_counts_before_any_work(capsys, args, message):
+    """Each bad count is one line naming the option, before the task's value grid loads
+    (the other options are small, so a missed check runs briefly and returns 0)."""
+    small = ["--task", "nav", "--controllers", "obs_penalty", "--samples", "8", "--horizons", "2",
+             "--repeats", "1", "--inner-steps", "1"]
+    assert main(["bench", "planner", *small, *args]) == 2
+    captured = capsys.readouterr()
+    assert f"dualguard: error: {message}" in captured.err and not captured.out, captured.err
+
 _THREADS_SCRIPT = """
 import json, os, pathlib, sys
 from tools.common import size_xla_cpu_pool
@@ -123,6 +140,56 @@ def test_bench_sim_json(cache, capsys):
     (row,) = _rows(capsys)
     assert row["cars"] == 2 and row["planner"] == "none" and row["devices"] == 1
     assert row["car_seconds_per_second"] == pytest.approx(2 * 2 * 0.02 / row["seconds"])
+
+
+def test_bench_brt_refuses_bad_repeats_and_no_tracks(capsys):
+    """Checked before the first solve (a missed check would solve and return 0)."""
+    small = ["bench", "brt", "--json", "--tracks", "oval", "--resolution", "0.2", "--headings", "16"]
+    for args, message in ((["--repeats", "0"], "--repeats must be at least 1, got 0"),
+                          (["--tracks"], "--tracks needs at least one value")):
+        assert main(small + args) == 2
+        captured = capsys.readouterr()
+        assert f"dualguard: error: {message}" in captured.err and not captured.out
+
+
+_SIM = ["bench", "sim", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
+        "--planners", "none", "--cars", "2", "--steps", "2", "--repeats", "1"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--devices", "0"], "--devices must be at least 1, got 0"),
+    (["--cars", "0"], "--cars must be at least 1, got 0"),
+    (["--steps", "0"], "--steps must be at least 1, got 0"),
+    (["--repeats", "0"], "--repeats must be at least 1, got 0"),
+    (["--planners", "fastest"], "--planners: unknown 'fastest'; valid: none, "),
+    (["--planners", "dualguard", "--cars", "128", "--planner-cars-max", "64"],
+     "nothing to run: every --cars count (128) is above the planners' limit of 64 cars (--planner-cars-max)"),
+])
+def test_bench_sim_refuses_bad_options_before_any_work(capsys, args, message):
+    assert main(_SIM + args) == 2
+    captured = capsys.readouterr()
+    assert f"dualguard: error: {message}" in captured.err and not captured.out, captured.err
+
+
+def test_bench_sim_refuses_more_devices_than_visible(capsys):
+    """The rows would say more devices than the run was spread over."""
+    import jax
+
+    n = len(jax.devices())
+    assert main(_SIM + ["--devices", str(n + 1)]) == 2
+    assert f"dualguard: error: --devices {n + 1} is more than the {n} visible device(s)" in capsys.readouterr().err
+
+
+def test_bench_sim_refuses_when_no_device_count_divides_the_cars(capsys, monkeypatch):
+    """3 cars on 2 (faked) devices: every pair is skipped, so the command says so (it
+    printed nothing and returned 0)."""
+    import jax
+
+    two = jax.devices()[:1] * 2
+    monkeypatch.setattr(jax, "devices", lambda *args, **kwargs: two)
+    assert main(_SIM + ["--cars", "3", "--devices", "2"]) == 2
+    assert ("dualguard: error: nothing to run: no --devices count (2) divides a --cars count (3)"
+            in capsys.readouterr().err)
 
 
 def test_variants_are_timed_in_turn():

@@ -12,7 +12,10 @@ import threading
 
 import pytest
 
+from sim.viewer.server import check_port
+from tools.cli import main
 from tools.view_tool import ViewCommand
+
 
 def _measure(capsys, **options) -> dict:
     assert ViewCommand(port=0, measure_seconds=2.0, **options).run() == 0
@@ -35,3 +38,23 @@ def test_k1000_thins_the_drawn_rollouts(capsys):
     report = _measure(capsys, samples=1000, horizon=100)
     assert report["K"] == 1000 and report["drawn_rollouts"] == 200
     assert report["drawn_segments"] == 200 * 50 and report["scene_updates_per_s"] > 0, report
+
+
+def test_an_unknown_host_is_refused_for_every_port(capsys):
+    """It hung with --port 0: viser retried port after port on a host it cannot bind."""
+    for port in (0, 8085):
+        with pytest.raises(ValueError, match="--host '999.1.1.1' cannot be resolved"):
+            check_port("999.1.1.1", port)
+    assert main(["view", "--host", "999.1.1.1", "--port", "0"]) == 2
+    assert "dualguard: error: --host '999.1.1.1' cannot be resolved" in capsys.readouterr().err
+
+
+def test_an_address_of_another_machine_is_refused_as_such(capsys):
+    """192.0.2.1 (reserved for documentation) is no address of this machine: the error
+    says so, not that the port is in use."""
+    for port in (0, 8085):
+        with pytest.raises(ValueError, match="--host '192.0.2.1' is not an address of this machine"):
+            check_port("192.0.2.1", port)
+    assert main(["view", "--host", "192.0.2.1", "--port", "8085"]) == 2
+    err = capsys.readouterr().err
+    assert "dualguard: error: --host '192.0.2.1' is not an address of this machine" in err and "in use" not in err

@@ -59,7 +59,7 @@ class PlannerBench:
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
     """Also time this many planner steps chained inside one jitted loop, as in the closed
-    loop (no host dispatch per step); reported per step as device_ms."""
+    loop (no host dispatch per step); reported per step as device_ms (0: skip this)."""
     resolution: float = 0.05
     """BRT grid spacing for --task race (metres)."""
     headings: int = 64
@@ -75,6 +75,14 @@ class PlannerBench:
     `xla_cpu_threads`."""
 
     def run(self) -> int:
+        _at_least("--samples", self.samples)
+        _at_least("--horizons", self.horizons)
+        _at_least("--repeats", (self.repeats,))
+        _at_least("--inner-steps", (self.inner_steps,), 0)
+        _some("--waits", self.waits)
+        for b in self.blocks:
+            if b < 1 or b & (b - 1):
+                raise CommandError(f"--blocks takes powers of two, got {b}")
         if self.cpu_cores and self.xla_cpu_threads:
             raise CommandError("give --cpu-cores or --xla-cpu-threads, not both")
         if self.cpu_cores:
@@ -86,9 +94,6 @@ class PlannerBench:
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
-        for b in self.blocks:
-            if b < 1 or b & (b - 1):
-                raise CommandError(f"--blocks takes powers of two, got {b}")
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
         dev = device_description()
         rows = []
@@ -112,7 +117,7 @@ class PlannerBench:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned")
                 calls[name, block, graphs, wait] = ChainedPlan(steps[executable], state, (x0, guard, task),
                                                                _WAITS[wait])
-                if self.inner_steps > 0 and (name, block) not in chains:
+                if self.inner_steps and (name, block) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
                     chains[name, block] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
             per_call = time_interleaved(calls, self.repeats)
@@ -132,6 +137,20 @@ class PlannerBench:
         if not self.json:
             _print_planner(rows)
         return 0
+
+
+def _at_least(option: str, values: tuple[int, ...], low: int = 1) -> None:
+    """Refuses (one line naming ``option``) an empty ``values`` or a value below ``low``."""
+    _some(option, values)
+    for v in values:
+        if v < low:
+            raise CommandError(f"{option} must be at least {low}, got {v}")
+
+
+def _some(option: str, values: tuple) -> None:
+    """Refuses (one line naming ``option``) an empty ``values``."""
+    if not values:
+        raise CommandError(f"{option} needs at least one value")
 
 
 def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False):
@@ -224,6 +243,9 @@ class BrtBench:
     def run(self) -> int:
         import time
 
+        _some("--tracks", self.tracks)
+        _at_least("--repeats", (self.repeats,))
+
         from dualguard import racing
         from dualguard.reach import SolverConfig
         from dualguard.track import load_track
@@ -235,7 +257,7 @@ class BrtBench:
         for name in self.tracks:
             track = load_track(name)
             times, info = [], None
-            for _ in range(max(1, self.repeats)):
+            for _ in range(self.repeats):
                 t0 = time.perf_counter()
                 _, info = racing.solve_track_brt(track, settings, progress=not self.json)
                 times.append(time.perf_counter() - t0)
@@ -282,7 +304,8 @@ class SimBench:
     """MJX implementations to compare (jax; warp is refused by the batched environment, see docs/benchmarks.md)."""
     devices: tuple[int, ...] = ()
     """Device counts to spread the batch over (default: 1, 2, 4, 8 up to the visible
-    devices); each run shards the cars with a NamedSharding on the batch axis."""
+    devices); each run shards the cars with a NamedSharding on the batch axis. A batch
+    runs only on the counts that divide it (the command refuses when none does)."""
     track: str = "rc_lab"
     """Track."""
     resolution: float = 0.05
@@ -299,6 +322,9 @@ class SimBench:
         gpu = jax.default_backend() == "gpu"
         cars = self.cars or ((1, 64, 1024, 8192) if gpu else (1, 64, 1024))
         limit = self.planner_cars_max or (max(cars) if gpu else 64)
+        visible = jax.devices()
+        counts = self.devices or tuple(c for c in (1, 2, 4, 8) if c <= len(visible))
+        runs = self._runs(cars, counts, limit, len(visible))
         setup = racing.load_setup(self.track, racing.BrtSettings(resolution=self.resolution, headings=self.headings),
                                   log=lambda m: print(m, file=sys.stderr))
         dev = device_description()
@@ -307,11 +333,7 @@ class SimBench:
             env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=100),
                                    plant_config=plant_lib.PlantConfig(impl=impl))
             plant = env.plant
-            visible = jax.devices()
-            counts = self.devices or tuple(c for c in (1, 2, 4, 8) if c <= len(visible))
-            for planner, n, d in [(p, n, d) for p in self.planners for n in cars for d in counts]:
-                if (planner != "none" and n > limit) or n % d:
-                    continue
+            for planner, n, d in runs:
                 keys = jax.random.split(jax.random.PRNGKey(0), n)
                 if planner == "none":
                     fn = _physics_loop(env, self.steps, visible[:d])
@@ -336,9 +358,36 @@ class SimBench:
                 if self.json:
                     print(dumps(row), flush=True)
                 else:
-                    print(f"{impl:5s} {planner:10s} cars={n:5d}  {row['car_seconds_per_second']:10.1f} car-s/s "
-                          f"({best:.3f} s for {self.steps} steps, compile {compile_s:.1f} s)", file=sys.stderr)
+                    print(f"{impl:5s} {planner:10s} cars={n:5d} devices={d}  "
+                          f"{row['car_seconds_per_second']:10.1f} car-s/s ({best:.3f} s for {self.steps} steps, "
+                          f"compile {compile_s:.1f} s)", file=sys.stderr)
         return 0
+
+    def _runs(self, cars, counts, limit: int, visible: int) -> list[tuple[str, int, int]]:
+        """The ``(planner, cars, devices)`` runs, the options checked first (one line each)."""
+        for option, values in (("--cars", cars), ("--devices", counts), ("--steps", (self.steps,)),
+                               ("--repeats", (self.repeats,)), ("--samples", (self.samples,)),
+                               ("--horizon", (self.horizon,))):
+            _at_least(option, values)
+        _at_least("--planner-cars-max", (self.planner_cars_max,), 0)
+        _some("--planners", self.planners)
+        _some("--impls", self.impls)
+        for d in counts:
+            if d > visible:
+                raise CommandError(f"--devices {d} is more than the {visible} visible device(s)")
+        for p in self.planners:
+            if p != "none" and p not in controllers.CONTROLLERS:
+                raise CommandError(f"--planners: unknown {p!r}; valid: none, {', '.join(controllers.CONTROLLER_NAMES)}")
+        runs = [(p, n, d) for p in self.planners for n in cars for d in counts
+                if (p == "none" or n <= limit) and n % d == 0]
+        if not runs:
+            joined = lambda xs: " ".join(map(str, xs))  # noqa: E731
+            if not any(n % d == 0 for n in cars for d in counts):
+                raise CommandError(f"nothing to run: no --devices count ({joined(counts)}) divides a --cars "
+                                   f"count ({joined(cars)}); give car counts that split evenly over the devices")
+            raise CommandError(f"nothing to run: every --cars count ({joined(cars)}) is above the planners' "
+                               f"limit of {limit} cars (--planner-cars-max), and --planners has no 'none'")
+        return runs
 
 
 def _timed(call) -> float:

@@ -24,7 +24,8 @@ class EvalCommand:
     track: str = "rc_lab"
     """Registered track name or a track file."""
     controllers: str = "all"
-    """'all' or a comma-separated list of controller names."""
+    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf,
+    brt_penalty_lrf, shield_mppi, dualguard."""
     episodes: int = 1
     """Episodes per controller (episode i of every controller shares its random stream)."""
     laps: int = 3

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import socket
 import sys
 
@@ -16,23 +17,26 @@ class PortInUseError(RuntimeError):
 def check_port(host: str, port: int) -> None:
     """Raises :class:`PortInUseError` (one line) unless ``host:port`` can be bound now.
 
-    ``port = 0`` asks the OS for a free port and always passes. The probe binds with
-    ``SO_REUSEADDR``, as the server will, so lingering closed connections do not count.
+    The host is resolved and bound for every port, ``port = 0`` (any free port) included,
+    so an unknown host or an address of another machine is a ``ValueError`` naming the
+    host (viser would retry ports forever). The probe binds with ``SO_REUSEADDR``, as the
+    server will, so lingering closed connections do not count.
     """
     if not isinstance(port, int) or not 0 <= port <= 65535:
         raise ValueError(f"--port must be an integer in 0..65535, got {port!r}")
-    if port == 0:
-        return
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except socket.gaierror as err:
-        raise ValueError(f"--host {host!r} is not an address of this machine ({err.strerror})") from None
+        raise ValueError(f"--host {host!r} cannot be resolved ({err.strerror})") from None
     family, _, _, _, address = infos[0]
     with socket.socket(family, socket.SOCK_STREAM) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             probe.bind(address)
         except OSError as err:
+            if err.errno == errno.EADDRNOTAVAIL:
+                raise ValueError(f"--host {host!r} is not an address of this machine ({err.strerror}); "
+                                 f"use 127.0.0.1, 0.0.0.0 or one of its own addresses") from None
             raise PortInUseError(f"port {port} on {host} is in use ({err.strerror}); "
                                  f"stop the other server or pick another with --port") from None
 

@@ -103,11 +103,11 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
     padded = -(-n // len(devices)) * len(devices)
     # Pad to a multiple of the device count with copies of the first episodes (dropped below).
     pad = lambda a: np.concatenate([np.asarray(a)] + [np.asarray(a)[: padded - n]] * (padded > n))
-    keys = _global_array(pad(jax.random.key_data(keys) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
+    keys = global_array(pad(jax.random.key_data(keys) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
                              else keys), batch)
-    switches = jax.tree_util.tree_map(lambda a: _global_array(pad(a), batch), switches)
+    switches = jax.tree_util.tree_map(lambda a: global_array(pad(a), batch), switches)
     replicated = NamedSharding(mesh, PartitionSpec())
-    env, guard, task = jax.tree_util.tree_map(lambda a: _global_array(np.asarray(a), replicated), (env, guard, task))
+    env, guard, task = jax.tree_util.tree_map(lambda a: global_array(np.asarray(a), replicated), (env, guard, task))
     out = _run(config, num_steps, batch, env, guard, task, keys, switches)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -116,7 +116,7 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
 
 
-def _global_array(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
+def global_array(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
     """``x`` (the same on every process) as one array laid out by ``sharding``."""
     return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 

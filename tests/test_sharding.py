@@ -4,6 +4,7 @@ JAX fixes its device count at start-up, so each run is a fresh process; the CPU 
 split into 4 devices with ``--xla_force_host_platform_device_count=4``.
 """
 
+import json
 import os
 import pathlib
 import subprocess
@@ -49,3 +50,18 @@ def test_one_and_four_devices_give_identical_results(tmp_path):
     for key in ("state", "control", "cost", "reason", "laps"):
         np.testing.assert_array_equal(four[key], one[key], err_msg=key)
     assert one["state"].shape == (6, 40, 4)
+
+
+@pytest.mark.slow
+def test_bench_sim_shards_the_physics_over_two_devices(tmp_path):
+    """The physics-only run places the environment on every device of its mesh (it was
+    left on the first one, and two devices failed with incompatible devices)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", DUALGUARD_CACHE=str(tmp_path / "cache"),
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    args = ["bench", "sim", "--json", "--planners", "none", "--cars", "4", "--devices", "2", "--steps", "2",
+            "--repeats", "1", "--track", "oval", "--resolution", "0.1", "--headings", "32"]
+    done = subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    row = json.loads(done.stdout.strip().splitlines()[-1])
+    assert (row["cars"], row["devices"], row["steps"]) == (4, 2, 2) and row["car_seconds_per_second"] > 0

@@ -336,8 +336,8 @@ class SimBench:
             for planner, n, d in runs:
                 keys = jax.random.split(jax.random.PRNGKey(0), n)
                 if planner == "none":
-                    fn = _physics_loop(env, self.steps, visible[:d])
-                    call = lambda: jax.block_until_ready(fn(env, keys))
+                    fn = _physics_loop(env, keys, self.steps, visible[:d])
+                    call = lambda: jax.block_until_ready(fn())
                 else:
                     cfg = controllers.controller_config(planner, setup.base_config.with_(
                         samples=self.samples, horizon=self.horizon, record=False))
@@ -398,15 +398,21 @@ def _timed(call) -> float:
     return time.perf_counter() - t0
 
 
-def _physics_loop(env, steps: int, devices):
-    """Cars with a constant command, the batch sharded over ``devices``."""
+def _physics_loop(env, keys, steps: int, devices):
+    """Cars with a constant command, one per key, the batch sharded over ``devices`` (the
+    environment replicated on each, as the closed loop places it); returns ``call() -> states``."""
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from sim import env as env_lib
+    from sim.closed_loop import global_array
 
-    batch = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    batch = NamedSharding(mesh, PartitionSpec("batch"))
+    env = jax.tree_util.tree_map(lambda a: global_array(np.asarray(a), NamedSharding(mesh, PartitionSpec())), env)
+    keys = global_array(np.asarray(keys), batch)
 
+    @jax.jit
     def run(env, keys):
         def one(key):
             state = env_lib.reset(env, key)
@@ -415,7 +421,7 @@ def _physics_loop(env, steps: int, devices):
 
         return jax.vmap(one)(jax.lax.with_sharding_constraint(keys, batch))
 
-    return jax.jit(run)
+    return lambda: run(env, keys)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,8 +19,14 @@ import numpy as np
 from dualguard import mppi
 from dualguard.dynamics import DubinsCar
 from dualguard.grid import GridSpec, ValueGrid
-from dualguard.reach import SolverConfig, solve_brt
+from dualguard.reach import SolverConfig
 from dualguard.tasks import NavigationTask
+
+
+OBSTACLE_FORMAT = ('{"x": [...], "y": [...], "r": [...]} or {"obstacles": [[x, y, r], ...]}, '
+                   'optionally with "half_size": h')
+MAX_GRID_NODES = 50_000_000
+"""The most BRT grid nodes ``grid_spec`` accepts (the solve keeps several float32 arrays of this size)."""
 
 
 def default_model() -> DubinsCar:
@@ -48,7 +54,7 @@ class NavWorld:
         if not np.all(np.isfinite(obs)) or np.any(obs[:, 2] <= 0):
             raise ValueError(f"{self.source}: obstacles must be finite with positive radii")
         if not (math.isfinite(self.half_size) and self.half_size > 0):
-            raise ValueError(f"{self.source}: half_size must be positive, got {self.half_size!r}")
+            raise ValueError(f"{self.source}: half_size must be finite and positive, got {self.half_size!r}")
         object.__setattr__(self, "obstacles", obs)
 
     @property
@@ -60,6 +66,8 @@ class NavWorld:
     def random(cls, seed: int, num_obstacles: int = 25, size: float = 10.0,
                radius_range: tuple[float, float] = (0.2, 0.9)) -> "NavWorld":
         """``num_obstacles`` discs placed uniformly in a ``size x size`` arena (deterministic per seed)."""
+        if isinstance(num_obstacles, bool) or not isinstance(num_obstacles, (int, np.integer)) or num_obstacles < 1:
+            raise ValueError(f"num_obstacles must be an integer >= 1, got {num_obstacles!r}")
         rng = np.random.default_rng(seed)
         h = size / 2
         xy = rng.uniform(-h * 0.9, h * 0.9, size=(num_obstacles, 2))
@@ -69,21 +77,35 @@ class NavWorld:
     @classmethod
     def from_file(cls, path) -> "NavWorld":
         """JSON with ``{"x": [...], "y": [...], "r": [...]}`` (the authors' format) or
-        ``{"obstacles": [[x, y, r], ...], "half_size": h}``."""
+        ``{"obstacles": [[x, y, r], ...]}``, either with an optional ``"half_size": h``."""
         path = pathlib.Path(path)
         try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
+            data = json.loads(path.read_text(), parse_int=float)  # a huge integer becomes inf
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise ValueError(f"{path}: cannot read obstacle file ({err})") from err
+
+        def bad(problem):
+            return ValueError(f"{path}: {problem}; expected {OBSTACLE_FORMAT}")
+
+        if not isinstance(data, dict):
+            raise bad(f"the top level must be a JSON object, got {json.dumps(data)[:40]}")
         if "obstacles" in data:
-            obs = np.asarray(data["obstacles"], np.float64)
+            rows = data["obstacles"]
+            if not (isinstance(rows, list) and all(_numbers(row, 3) for row in rows)):
+                raise bad("'obstacles' must be a list of [x, y, r] number triples")
+            obs = np.asarray(rows, np.float64).reshape(-1, 3)
         elif {"x", "y", "r"} <= set(data):
+            if not all(_numbers(data[k]) for k in ("x", "y", "r")):
+                raise bad("'x', 'y' and 'r' must be lists of numbers")
             if not len(data["x"]) == len(data["y"]) == len(data["r"]):
-                raise ValueError(f"{path}: x, y and r lists differ in length")
+                raise bad("the x, y and r lists differ in length")
             obs = np.stack([np.asarray(data[k], np.float64) for k in ("x", "y", "r")], -1)
         else:
-            raise ValueError(f"{path}: expected keys 'obstacles' or 'x', 'y', 'r'")
-        return cls(obs, float(data.get("half_size", 5.0)), str(path))
+            raise bad("no key 'obstacles' nor keys 'x', 'y', 'r'")
+        half_size = data.get("half_size", 5.0)
+        if not _numbers([half_size]):
+            raise bad(f"'half_size' must be a number, got {half_size!r}")
+        return cls(obs, float(half_size), str(path))
 
     def task(self, goal, **weights) -> NavigationTask:
         weights = {"position_weight": 1.0, "control_weight": 0.0, **weights}
@@ -93,10 +115,41 @@ class NavWorld:
         return {"obstacles": self.obstacles.tolist(), "half_size": self.half_size}
 
 
+def _numbers(value, length: int | None = None) -> bool:
+    """``value`` is a JSON list of numbers (not booleans), of ``length`` items if given."""
+    return (isinstance(value, list) and (length is None or len(value) == length)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+
+
+def check_resolution(resolution, name: str = "resolution") -> tuple[int, int, int]:
+    """``resolution`` as three node counts (x, y, theta), each >= 2, at most ``MAX_GRID_NODES`` in all;
+    ``name`` is what an error calls it."""
+    res = tuple(resolution)
+    if len(res) != 3 or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2
+                                for n in res):
+        raise ValueError(f"{name} must be three node counts (x, y, theta), each >= 2, got {res}")
+    total = math.prod(int(n) for n in res)
+    if total > MAX_GRID_NODES:
+        raise ValueError(f"{name} {' x '.join(str(n) for n in res)} is {total:,} grid nodes, "
+                         f"more than the limit of {MAX_GRID_NODES:,}")
+    return tuple(int(n) for n in res)
+
+
 def grid_spec(world: NavWorld, resolution: tuple[int, int, int]) -> GridSpec:
     """The BRT grid: the arena plus 0.5 m margin, theta periodic."""
+    resolution = check_resolution(resolution)
     m = world.half_size + 0.5
     return GridSpec.from_bounds((-m, -m, -math.pi), (m, m, math.pi), resolution, (False, False, True))
+
+
+def check_grid_covers(world: NavWorld, spec: GridSpec, source) -> None:
+    """Raises ValueError (naming ``source``) unless ``spec`` spans the arena's x-y box (theta is periodic)."""
+    h, tol = world.half_size, 1e-6 * (1.0 + world.half_size)
+    if all(spec.lo[a] <= -h + tol and spec.hi[a] >= h - tol for a in (0, 1)):
+        return
+    raise ValueError(f"{source}: value grid covers x [{spec.lo[0]:.4g}, {spec.hi[0]:.4g}], "
+                     f"y [{spec.lo[1]:.4g}, {spec.hi[1]:.4g}], but the arena is x, y in [{-h:.4g}, {h:.4g}]; "
+                     "the grid must cover the whole arena")
 
 
 def failure_values(world: NavWorld, spec: GridSpec) -> np.ndarray:
@@ -110,15 +163,6 @@ def failure_values(world: NavWorld, spec: GridSpec) -> np.ndarray:
 def brt_recipe(world: NavWorld, model, spec: GridSpec, solver: SolverConfig) -> dict:
     return {"kind": "nav_brt", "world": world.describe(), "model": model.params(),
             "grid": spec.to_dict(), "solver": dataclasses.asdict(solver)}
-
-
-def build_guard(world: NavWorld, model, resolution=(101, 101, 64), solver: SolverConfig = SolverConfig(),
-                progress: bool = True):
-    """Solves the BRT for ``world``; returns ``(guard, report)``."""
-    spec = grid_spec(world, resolution)
-    values, report = solve_brt(model, spec, failure_values(world, spec), solver, progress=progress,
-                               label="nav BRT")
-    return ValueGrid.from_values(spec, values), report
 
 
 def sample_episodes(world: NavWorld, guard: ValueGrid, n: int, seed: int, min_distance: float = 4.0,

@@ -1,5 +1,6 @@
 """The planar-navigation demo end to end (tiny settings) and its bad-input handling."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -9,6 +10,10 @@ from tools.cli import main
 
 FIELDS = {"crash_rate", "goal_rate", "rel_cost", "rel_cost_se", "comp_time_ms", "episodes", "crashes",
           "timeout_rate", "interventions", "min_margin"}
+
+# Options that keep a run short, should a check be missing and the command go on.
+TINY = ["nav", "--episodes", "1", "--samples", "8", "--horizon", "5", "--steps", "5", "--json",
+        "--controllers", "dualguard"]
 
 
 @pytest.fixture
@@ -56,6 +61,7 @@ def test_nav_with_external_value_grid(cache, capsys):
                  str(cache / "grid.npz"), "--threshold", "0.1"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["config"]["brt"]["source"].endswith("grid.npz")
+    assert report["config"]["brt"]["sha256"] == hashlib.sha256((cache / "grid.npz").read_bytes()).hexdigest()
 
 
 @pytest.mark.parametrize(
@@ -72,3 +78,103 @@ def test_nav_bad_input_is_one_clear_line(cache, capsys, extra, message):
     assert main(["nav", "--steps", "5", *extra]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("5", "the top level must be a JSON object, got 5"),
+        ("[[1, 2, 0.5]]", "the top level must be a JSON object, got [[1"),
+        ('{"x": 1, "y": 2, "r": 3}', "'x', 'y' and 'r' must be lists of numbers"),
+        ('{"x": [1, 2], "y": [2], "r": [3]}', "the x, y and r lists differ in length"),
+        ('{"obstacles": [[1, 2, 0.5]], "half_size": "big"}', "'half_size' must be a number, got 'big'"),
+        ('{"obstacles": "abc"}', "'obstacles' must be a list of [x, y, r] number triples"),
+        ('{"obstacles": [[1, 2], [3, 4, 5]]}', "'obstacles' must be a list of [x, y, r] number triples"),
+        ('{"obstacles": [["1", 2, 0.5]]}', "'obstacles' must be a list of [x, y, r] number triples"),
+        ('{"obstacles": [[1, 2, 0.5]], "half_size": 1' + "0" * 400 + "}", "half_size must be finite"),
+        ('{"radius": 1}', "no key 'obstacles' nor keys 'x', 'y', 'r'"),
+    ],
+)
+def test_nav_badly_shaped_obstacle_file_names_the_file(cache, capsys, content, message):
+    path = cache / "obstacles.json"
+    path.write_text(content)
+    assert main(["nav", "--steps", "5", "--obstacles", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{path}: " in err and message in err and "Traceback" not in err
+    if "half_size must be finite" not in message:
+        assert '{"obstacles": [[x, y, r], ...]}' in err  # says what is expected
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--resolution", "0", "0", "0"], "--resolution must be three node counts (x, y, theta), each >= 2"),
+        (["--resolution", "1", "1", "1"], "each >= 2, got (1, 1, 1)"),
+        (["--pad", "-1"], "--pad must be a finite number >= 0, got -1.0"),
+        (["--pad", "nan"], "--pad must be a finite number >= 0, got nan"),
+        (["--num-obstacles", "-1"], "--num-obstacles must be >= 1, got -1"),
+        (["--num-obstacles", "0"], "--num-obstacles must be >= 1, got 0"),
+    ],
+)
+def test_nav_bad_numeric_options_fail_before_the_solve(cache, capsys, extra, message):
+    assert main([*TINY, "--resolution", "21", "21", "8", *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (cache / "cache").exists()  # nothing was solved or cached
+
+
+def test_nav_resolution_has_an_upper_bound(cache, capsys, monkeypatch):
+    from dualguard import nav
+
+    assert nav.check_resolution((101, 101, 64)) == (101, 101, 64)  # the default fits the real bound
+    monkeypatch.setattr(nav, "MAX_GRID_NODES", 3000)  # so that a missing check still runs only a tiny solve
+    assert main([*TINY, "--resolution", "21", "21", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "--resolution 21 x 21 x 8 is 3,528 grid nodes, more than the limit of 3,000" in err
+    assert not (cache / "cache").exists()
+
+
+def test_nav_library_refuses_bad_resolution_and_obstacle_count():
+    from dualguard import nav
+
+    world = nav.NavWorld.random(0, 3)
+    for bad in [(0, 0, 0), (1, 41, 16), (41, 41)]:
+        with pytest.raises(ValueError, match="resolution must be three node counts"):
+            nav.grid_spec(world, bad)
+    with pytest.raises(ValueError, match=r"resolution 1000 x 1000 x 100 is 100,000,000 grid nodes, more than"):
+        nav.grid_spec(world, (1000, 1000, 100))
+    with pytest.raises(ValueError, match="num_obstacles must be an integer >= 1, got -1"):
+        nav.NavWorld.random(0, -1)
+
+
+@pytest.mark.parametrize("where", ["file_as_folder", "folder"])
+def test_nav_unwritable_out_fails_before_the_run(cache, capsys, where):
+    blocker = cache / "blocker"
+    blocker.write_text("")
+    out = blocker / "nav.json" if where == "file_as_folder" else cache
+    assert main([*TINY, "--resolution", "21", "21", "8", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: " in err and "Traceback" not in err
+    assert not (cache / "cache").exists()  # it failed before the BRT solve
+
+
+def test_out_check_leaves_no_file_behind(tmp_path):
+    from tools.common import check_writable
+
+    out = tmp_path / "new" / "deeper" / "nav.json"
+    check_writable(out)
+    assert out.parent.is_dir() and list(out.parent.iterdir()) == []
+
+
+def test_nav_value_file_must_cover_the_arena(cache, capsys):
+    from dualguard import nav
+
+    xs = ys = np.linspace(0.0, 1.0, 11)
+    ts = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    path = cache / "small.npz"
+    np.savez(path, values=np.ones((11, 11, 8)), x=xs, y=ys, theta=ts)
+    assert main([*TINY, "--threshold", "0.1", "--value-file", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: value grid covers x [0, 1], y [0, 1], but the arena is x, y in [-5, 5]" in err
+    world = nav.NavWorld.random(0, 3)
+    nav.check_grid_covers(world, nav.grid_spec(world, (11, 11, 8)), path)  # the BRT grid itself covers it

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import math
 import pathlib
 import sys
 
@@ -16,8 +18,8 @@ from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid
 from sim.timing import plan_latencies
-from tools.common import (CommandError, device_description, dumps, mean_se, parse_threshold, print_table,
-                          versions)
+from tools.common import (CommandError, check_writable, device_description, dumps, mean_se, parse_threshold,
+                          print_table, versions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +37,8 @@ class NavCommand:
     seed: int = 0
     """Seed for the obstacle field, the episodes and the planner noise."""
     controllers: str = "all"
-    """'all' or a comma-separated list of controller names."""
+    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf,
+    brt_penalty_lrf, shield_mppi, dualguard."""
     steps: int = 1000
     """Time limit per episode, in control steps (50 Hz)."""
     obstacles: pathlib.Path | None = None
@@ -60,14 +63,25 @@ class NavCommand:
     out: pathlib.Path | None = None
     """Also write the JSON result to this file."""
 
-    def run(self) -> int:
+    def validate(self) -> None:
+        """Checks the numeric options (before anything is loaded or solved)."""
         if self.episodes < 1 or self.samples < 1 or self.horizon < 1 or self.steps < 1:
             raise CommandError("--episodes, --samples, --horizon and --steps must be positive")
+        if self.num_obstacles < 1:
+            raise CommandError(f"--num-obstacles must be >= 1, got {self.num_obstacles}")
+        if not (math.isfinite(self.pad) and self.pad >= 0):
+            raise CommandError(f"--pad must be a finite number >= 0, got {self.pad}")
+        nav.check_resolution(self.resolution, "--resolution")
+
+    def run(self) -> int:
+        self.validate()
         names = controllers.parse_controllers(self.controllers)
         threshold = parse_threshold(self.threshold)
         log = (lambda m: print(m, file=sys.stderr)) if self.json else print
         world = nav.NavWorld.from_file(self.obstacles) if self.obstacles else nav.NavWorld.random(
             self.seed, self.num_obstacles)
+        if self.out is not None:
+            check_writable(self.out)
         model = nav.default_model()
         guard, brt_info = self._guard(world, model, log)
         if threshold is None:
@@ -98,7 +112,9 @@ class NavCommand:
     def _guard(self, world, model, log):
         if self.value_file is not None:
             guard = load_external_grid(self.value_file)
-            return guard, {"source": str(self.value_file)}
+            nav.check_grid_covers(world, guard.spec, self.value_file)
+            digest = hashlib.sha256(self.value_file.read_bytes()).hexdigest()
+            return guard, {"source": str(self.value_file), "sha256": digest}
         spec = nav.grid_spec(world, self.resolution)
         solver = SolverConfig()
         recipe = dict(nav.brt_recipe(world, model, spec, solver), pad=self.pad)

@@ -91,7 +91,7 @@ def test_stale_file_is_refused_with_both_fingerprints(tmp_path, monkeypatch):
         racing.track_brt(track, other, path=path, build=False)
     msg = str(err.value)
     assert racing.fingerprint_of(track, COARSE) in msg and racing.fingerprint_of(track, other) in msg
-    assert "dualguard brt oval" in msg
+    assert "dualguard brt oval" in msg and f"--out {path} --rebuild" in msg
     # a stale file the caller named is rebuilt only when asked, saying why
     with pytest.raises(StaleValueFileError, match="pass --rebuild"):
         racing.track_brt(track, other, path=path, progress=False, log=lambda m: None)

@@ -143,6 +143,11 @@ def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, ca
     assert main(args) == 2 and "not empty; pass --force" in capsys.readouterr().err
     assert (out / "summary.json").read_bytes() == before
     assert main(args[:-1] + [str(out / "summary.csv")]) == 2 and "is a file" in capsys.readouterr().err
+    # --force replaces the run's results and keeps the user's other files
+    (out / "notes.txt").write_text("mine")
+    assert main(args + ["--force", "--seed", "1"]) == 0
+    assert json.loads((out / "summary.json").read_text())["config"]["seed"] == 1
+    assert (out / "notes.txt").read_text() == "mine" and not list(out.glob(".*.tmp"))
 
 
 def test_eval_config_refuses_bad_settings():

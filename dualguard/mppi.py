@@ -501,7 +501,6 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     averaged = jnp.einsum("k,khu->hu", weights, out.controls)
     nominal = jnp.clip(jnp.where(finite > 0, averaged, state.nominal), lo, hi)
     u = nominal[0]
-    planned = u
     changed = jnp.zeros((), bool)
     shield = config.cost_source == "shield" if switches is None else switches.source("shield")
     if config.repair_steps and (switches is not None or shield):
@@ -516,7 +515,7 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     # A non-finite state tells the filters nothing (its value is the outside value, its
     # gradient zero, so u*_safe would be an arbitrary corner of the control box): keep
     # the warm start's control, which every sample's non-finite cost left in place.
-    u, changed = jnp.where(state_ok, u, planned), changed & state_ok
+    u, changed = jnp.where(state_ok, u, nominal[0]), changed & state_ok
     value = guard.value(x) if guard is not None else jnp.zeros((), jnp.float32)
     shifted = jnp.concatenate([nominal[1:], nominal[-1:]], axis=0)
     fraction = jnp.sum(out.filtered_steps) / (config.samples * config.horizon)

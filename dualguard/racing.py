@@ -187,7 +187,7 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
     if not build:
         hint = rebuild_hint(track, settings) + (f" --out {path} --rebuild" if path is not None else "")
         path = path if path is not None else cached_path(f"brt-{track.name}", recipe)
-        return load_value_file(path, expected_fingerprint=fingerprint_of(track, settings), rebuild_hint=hint)
+        return load_value_file(path, expected_fingerprint=fingerprint(recipe), rebuild_hint=hint)
 
     def make():
         log(f"building the BRT of {track.name} ({brt_grid(track, settings.resolution, settings.headings).size} cells)")

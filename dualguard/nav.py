@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard import mppi
+from dualguard import mppi, reach
 from dualguard.dynamics import DubinsCar
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.reach import SolverConfig
@@ -25,8 +25,6 @@ from dualguard.tasks import NavigationTask
 
 OBSTACLE_FORMAT = ('{"x": [...], "y": [...], "r": [...]} or {"obstacles": [[x, y, r], ...]}, '
                    'optionally with "half_size": h')
-MAX_GRID_NODES = 50_000_000
-"""The most BRT grid nodes ``grid_spec`` accepts (the solve keeps several float32 arrays of this size)."""
 
 
 def default_model() -> DubinsCar:
@@ -122,16 +120,16 @@ def _numbers(value, length: int | None = None) -> bool:
 
 
 def check_resolution(resolution, name: str = "resolution") -> tuple[int, int, int]:
-    """``resolution`` as three node counts (x, y, theta), each >= 2, at most ``MAX_GRID_NODES`` in all;
+    """``resolution`` as three node counts (x, y, theta), each >= 2, at most ``reach.MAX_GRID_NODES`` in all;
     ``name`` is what an error calls it."""
     res = tuple(resolution)
     if len(res) != 3 or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2
                                 for n in res):
         raise ValueError(f"{name} must be three node counts (x, y, theta), each >= 2, got {res}")
     total = math.prod(int(n) for n in res)
-    if total > MAX_GRID_NODES:
+    if total > reach.MAX_GRID_NODES:
         raise ValueError(f"{name} {' x '.join(str(n) for n in res)} is {total:,} grid nodes, "
-                         f"more than the limit of {MAX_GRID_NODES:,}")
+                         f"more than the limit of {reach.MAX_GRID_NODES:,}")
     return tuple(int(n) for n in res)
 
 

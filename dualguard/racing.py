@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard import mppi
+from dualguard import mppi, reach
 from dualguard.cache import cached_path, cached_value_file
 from dualguard.dynamics import KinematicBicycle
 from dualguard.grid import GridField, GridSpec, ValueGrid
@@ -95,10 +95,6 @@ def track_field(track: Track, spec2d: GridSpec) -> GridField:
     return GridField.from_channels(spec2d, values, outside=(-1.0, OUTSIDE_CENTER_DISTANCE))
 
 
-# The HJ solve keeps about ten float32 copies of the grid: 64 M cells take some 2.5 GB.
-MAX_BRT_CELLS = 64_000_000
-
-
 def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin: float = 0.4) -> GridSpec:
     """The BRT grid: the track's bounding box plus ``margin``, ``resolution`` metres, theta periodic."""
     if not (math.isfinite(resolution) and resolution > 0):
@@ -109,9 +105,9 @@ def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin:
     hi = track.bounds[1] + margin
     shape = tuple(int(math.ceil((h - l) / resolution)) + 1 for l, h in zip(lo, hi))
     cells = shape[0] * shape[1] * headings
-    if cells > MAX_BRT_CELLS:
+    if cells > reach.MAX_GRID_NODES:
         raise ValueError(f"a BRT of {track.name} at {resolution:g} m and {headings} headings would have "
-                         f"{shape[0]} x {shape[1]} x {headings} = {cells:,} cells, more than {MAX_BRT_CELLS:,}; "
+                         f"{shape[0]} x {shape[1]} x {headings} = {cells:,} cells, more than {reach.MAX_GRID_NODES:,}; "
                          f"use a coarser resolution or fewer headings")
     hi = lo + resolution * (np.asarray(shape) - 1)
     return GridSpec.from_bounds((lo[0], lo[1], -math.pi), (hi[0], hi[1], math.pi), shape + (headings,),

@@ -24,6 +24,11 @@ from dualguard.grid import GridSpec
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 
+# The solve keeps about ten float32 copies of the grid: 64 M nodes take some 2.5 GB.
+# Callers that derive a grid from user settings check it against this first, so their
+# error can name the setting (``racing.brt_grid``, ``nav.check_resolution``).
+MAX_GRID_NODES = 64_000_000
+
 
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
@@ -127,6 +132,9 @@ def solve_brt(model, spec: GridSpec, failure: np.ndarray, config: SolverConfig =
     Returns:
         ``values (*spec.shape)`` float32 (``V <= 0`` is the BRT) and a :class:`ReachReport`.
     """
+    if spec.size > MAX_GRID_NODES:
+        raise ValueError(f"{label}: a grid of {' x '.join(map(str, spec.shape))} = {spec.size:,} nodes is more "
+                         f"than the solver's limit of {MAX_GRID_NODES:,}")
     failure = np.asarray(failure, np.float32)
     if failure.shape != spec.shape:
         raise ValueError(f"failure values have shape {failure.shape}, grid is {spec.shape}")

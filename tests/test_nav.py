@@ -124,10 +124,10 @@ def test_nav_bad_numeric_options_fail_before_the_solve(cache, capsys, extra, mes
 
 
 def test_nav_resolution_has_an_upper_bound(cache, capsys, monkeypatch):
-    from dualguard import nav
+    from dualguard import nav, reach
 
     assert nav.check_resolution((101, 101, 64)) == (101, 101, 64)  # the default fits the real bound
-    monkeypatch.setattr(nav, "MAX_GRID_NODES", 3000)  # so that a missing check still runs only a tiny solve
+    monkeypatch.setattr(reach, "MAX_GRID_NODES", 3000)  # so that a missing check still runs only a tiny solve
     assert main([*TINY, "--resolution", "21", "21", "8"]) == 2
     err = capsys.readouterr().err
     assert "--resolution 21 x 21 x 8 is 3,528 grid nodes, more than the limit of 3,000" in err

@@ -61,3 +61,12 @@ def test_bad_solver_inputs():
         solve_brt(DubinsCar(), spec, np.zeros((4, 4, 4)), progress=False)
     with pytest.raises(ValueError, match="NaN"):
         solve_brt(DubinsCar(), spec, np.full(spec.shape, np.nan), progress=False)
+
+
+def test_solve_refuses_a_grid_beyond_the_node_limit(monkeypatch):
+    from dualguard import reach
+
+    monkeypatch.setattr(reach, "MAX_GRID_NODES", 1000)
+    spec = GridSpec.from_bounds((-1.0, -1.0, -np.pi), (1.0, 1.0, np.pi), (11, 11, 9), (False, False, True))
+    with pytest.raises(ValueError, match=r"nav BRT: a grid of 11 x 11 x 9 = 1,089 nodes is more than the solver's limit of 1,000"):
+        reach.solve_brt(DubinsCar(), spec, np.ones(spec.shape), progress=False, label="nav BRT")

@@ -97,23 +97,36 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
     """
     num_steps = num_steps or env.max_steps
     devices = list(devices or jax.devices())
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    batch = NamedSharding(mesh, PartitionSpec("batch"))
     n = keys.shape[0]
     padded = -(-n // len(devices)) * len(devices)
     # Pad to a multiple of the device count with copies of the first episodes (dropped below).
     pad = lambda a: np.concatenate([np.asarray(a)] + [np.asarray(a)[: padded - n]] * (padded > n))
-    keys = global_array(pad(jax.random.key_data(keys) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
-                             else keys), batch)
-    switches = jax.tree_util.tree_map(lambda a: global_array(pad(a), batch), switches)
-    replicated = NamedSharding(mesh, PartitionSpec())
-    env, guard, task = jax.tree_util.tree_map(lambda a: global_array(np.asarray(a), replicated), (env, guard, task))
+    keys = pad(jax.random.key_data(keys) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key) else keys)
+    batch, (keys, switches), (env, guard, task) = mesh_placement(
+        devices, (keys, jax.tree_util.tree_map(pad, switches)), (env, guard, task))
     out = _run(config, num_steps, batch, env, guard, task, keys, switches)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
+
+
+def mesh_placement(devices, batched, replicated):
+    """Lays pytrees out on a one-axis mesh over ``devices``, as :func:`run` runs on it.
+
+    Args:
+        batched: arrays (the same on every process) whose leading axis, a multiple of
+            ``len(devices)``, is split over the devices.
+        replicated: arrays copied whole to every device.
+
+    Returns:
+        ``(batch sharding, batched, replicated)``, the trees as global ``jax.Array`` s.
+    """
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    batch, every = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    place = lambda tree, sharding: jax.tree_util.tree_map(lambda a: global_array(np.asarray(a), sharding), tree)
+    return batch, place(batched, batch), place(replicated, every)
 
 
 def global_array(x: np.ndarray, sharding: NamedSharding) -> jax.Array:

@@ -401,16 +401,10 @@ def _timed(call) -> float:
 def _physics_loop(env, keys, steps: int, devices):
     """Cars with a constant command, one per key, the batch sharded over ``devices`` (the
     environment replicated on each, as the closed loop places it); returns ``call() -> states``."""
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
     from sim import env as env_lib
-    from sim.closed_loop import global_array
+    from sim.closed_loop import mesh_placement
 
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    batch = NamedSharding(mesh, PartitionSpec("batch"))
-    env = jax.tree_util.tree_map(lambda a: global_array(np.asarray(a), NamedSharding(mesh, PartitionSpec())), env)
-    keys = global_array(np.asarray(keys), batch)
+    batch, keys, env = mesh_placement(devices, keys, env)
 
     @jax.jit
     def run(env, keys):

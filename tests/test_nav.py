@@ -42,9 +42,14 @@ def test_nav_json_with_obstacle_file(cache, capsys):
     assert report["config"]["brt"]["converged"] in (True, False)
     assert report["config"]["threshold_used"] > 0
     assert json.loads(out.read_text()) == report
+    # an existing --out is refused before any work, and kept
+    assert main(args) == 2
+    assert f"{out}: file exists; pass --force to overwrite" in capsys.readouterr().err
+    assert json.loads(out.read_text()) == report
     # the BRT is cached: a second run does not solve again
-    assert main(args) == 0
+    assert main([*args, "--force"]) == 0
     assert "solving" not in capsys.readouterr().err
+    assert json.loads(out.read_text())["controllers"].keys() == report["controllers"].keys()
 
 
 def test_nav_with_external_value_grid(cache, capsys):

@@ -38,6 +38,15 @@ def check_writable(path: pathlib.Path) -> pathlib.Path:
     return path
 
 
+def check_new_file(path: pathlib.Path, force: bool) -> pathlib.Path:
+    """:func:`check_writable`, and a CommandError for a file that exists unless ``force``
+    (for outputs a user would not want replaced by accident, such as results). Returns ``path``."""
+    path = pathlib.Path(path)
+    if path.is_file() and not force:
+        raise CommandError(f"{path}: file exists; pass --force to overwrite")
+    return check_writable(path)
+
+
 def parse_threshold(text: str) -> float | None:
     """``"auto"`` -> None, else a finite float."""
     if text.strip().lower() == "auto":

@@ -18,7 +18,7 @@ from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid
 from sim.timing import plan_latencies
-from tools.common import (CommandError, check_writable, device_description, dumps, mean_se, parse_threshold,
+from tools.common import (CommandError, check_new_file, device_description, dumps, mean_se, parse_threshold,
                           print_table, versions)
 
 
@@ -61,7 +61,9 @@ class NavCommand:
     json: bool = False
     """Print one JSON object instead of the table."""
     out: pathlib.Path | None = None
-    """Also write the JSON result to this file."""
+    """Also write the JSON result to this file (an existing one is refused unless --force)."""
+    force: bool = False
+    """Replace an existing --out file."""
 
     def validate(self) -> None:
         """Checks the numeric options (before anything is loaded or solved)."""
@@ -81,7 +83,7 @@ class NavCommand:
         world = nav.NavWorld.from_file(self.obstacles) if self.obstacles else nav.NavWorld.random(
             self.seed, self.num_obstacles)
         if self.out is not None:
-            check_writable(self.out)
+            check_new_file(self.out, self.force)
         model = nav.default_model()
         guard, brt_info = self._guard(world, model, log)
         if threshold is None:

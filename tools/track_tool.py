@@ -146,7 +146,7 @@ class TrackShow:
     name: tyro.conf.Positional[str] = DEFAULT_TRACK
     """Registered track name or a track file."""
     out: pathlib.Path = pathlib.Path("track.png")
-    """Output image (.png, .pdf or .svg)."""
+    """Output image (.png, .pdf or .svg); replaced if it exists."""
     failure: bool = True
     """Shade the failure set (off the track)."""
     brt: bool = True

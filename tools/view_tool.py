@@ -52,7 +52,7 @@ class ViewCommand:
     replay: pathlib.Path | None = None
     """Play this `dualguard eval` output directory instead of the live loop."""
     export: pathlib.Path | None = None
-    """With --replay: write a self-contained HTML replay to this file and exit (no server)."""
+    """With --replay: write a self-contained HTML replay to this file (replaced if it exists) and exit (no server)."""
     measure_seconds: float | None = None
     """Live: run this long, print JSON (scene updates/s, steps/s, planner ms, K, H) and exit."""
 

@@ -63,4 +63,6 @@ def parse_controllers(spec: str) -> tuple[str, ...]:
     for n in names:
         if n not in CONTROLLERS:
             raise ValueError(f"unknown controller {n!r}; valid: all, {', '.join(CONTROLLER_NAMES)}")
+        if names.count(n) > 1:
+            raise ValueError(f"controller {n!r} named twice in {spec!r}")
     return names

@@ -99,8 +99,8 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
     devices = list(devices or jax.devices())
     n = keys.shape[0]
     padded = -(-n // len(devices)) * len(devices)
-    # Pad to a multiple of the device count with copies of the first episodes (dropped below).
-    pad = lambda a: np.concatenate([np.asarray(a)] + [np.asarray(a)[: padded - n]] * (padded > n))
+    # Pad to a multiple of the device count with copies of episodes (dropped below).
+    pad = lambda a: pad_batch(a, padded)
     keys = pad(jax.random.key_data(keys) if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key) else keys)
     batch, (keys, switches), (env, guard, task) = mesh_placement(
         devices, (keys, jax.tree_util.tree_map(pad, switches)), (env, guard, task))
@@ -110,6 +110,13 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
 
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
+
+
+def pad_batch(a, size: int) -> np.ndarray:
+    """``a (n, ...)`` grown to ``(size, ...)`` by repeating its rows in turn (``size >= n >= 1``),
+    so that even one episode fills a batch of eight devices."""
+    a = np.asarray(a)
+    return np.take(a, np.arange(size) % a.shape[0], axis=0)
 
 
 def mesh_placement(devices, batched, replicated):

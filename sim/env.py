@@ -106,7 +106,9 @@ class EnvState:
         step: ``()`` control steps taken.
         done: ``()`` the episode has ended (the state stops changing).
         reason: ``()`` index into :data:`sim.events.REASONS`.
-        event_xy: ``(2,)`` where the episode ended badly (the offending footprint corner).
+        event_xy: ``(2,)`` where the episode ended badly: the footprint point furthest off
+            the track, the car's position on a wrong-way ending, its last finite position
+            when the simulation diverged.
         event_time: ``()`` when it ended (s).
         clearance: ``()`` smallest footprint clearance so far (m).
     """
@@ -165,7 +167,8 @@ def step(env: Env, state: EnvState, u) -> EnvState:
     bad = (reason == events.OFF_TRACK) | (reason == events.UNSTABLE) | (reason == events.WRONG_WAY)
     new = EnvState(
         plant=new_plant, params=state.params, laps=laps, step=t_index, done=ended, reason=reason,
-        event_xy=jnp.where(bad, jnp.where(reason == events.OFF_TRACK, worst_xy, obs[:2]), state.event_xy),
+        event_xy=jnp.where(bad, jnp.select([reason == events.OFF_TRACK, reason == events.UNSTABLE],
+                                           [worst_xy, true_state(env, state)[:2]], obs[:2]), state.event_xy),
         event_time=jnp.where(ended, t, state.event_time),
         clearance=jnp.minimum(state.clearance, jnp.where(healthy, clearance, -jnp.inf)))
     return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), state, new)

@@ -40,7 +40,8 @@ class EvalConfig:
         samples, horizon: MPPI ``K`` and ``H``.
         seed: seed of everything random.
         k_c: weight of the centre-line distance in the cost (13).
-        threshold: filter threshold on V (None: ``dt * max |dV/dt|`` from the BRT).
+        threshold: filter threshold on V (None: one step's worst fall of V plus the grid's
+            error, :func:`dualguard.filters.recommended_threshold`).
         obs_noise: std of the observation noise on (x, y, theta, v).
         randomization: domain-randomisation ranges.
         time_limit: seconds per episode (None: 30 s per lap).
@@ -71,6 +72,11 @@ class EvalConfig:
                 raise ValueError(f"unknown controller {name!r}; valid: {', '.join(controllers.CONTROLLER_NAMES)}")
         if not self.controllers:
             raise ValueError("no controller to evaluate")
+        repeated = sorted({name for name in self.controllers if self.controllers.count(name) > 1})
+        if repeated:
+            raise ValueError(f"controller named twice: {', '.join(repeated)}")
+        randomize.check_seed(self.seed)
+        self.env_config()  # checks laps, time_limit and obs_noise before any BRT is loaded
         for name in ("episodes", "laps", "samples", "horizon", "timing_repeats"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -82,6 +88,12 @@ class EvalConfig:
         if self.backend == "pallas" and jax.default_backend() != "gpu":
             raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
                              f"scan, or pallas_interpret (the kernel interpreted, slow)")
+
+
+    def env_config(self) -> env_lib.EnvConfig:
+        """The episode settings of this evaluation."""
+        return env_lib.EnvConfig(laps=self.laps, time_limit=self.time_limit, obs_noise=self.obs_noise,
+                                 randomization=self.randomization)
 
 
 @dataclasses.dataclass
@@ -105,9 +117,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
                                                         setup.base_config.dt), 4)
     base = setup.base_config.with_(samples=cfg.samples, horizon=cfg.horizon, filter_threshold=threshold,
                                    backend=cfg.backend, record=False)
-    env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=cfg.laps, time_limit=cfg.time_limit,
-                                                          obs_noise=cfg.obs_noise,
-                                                          randomization=cfg.randomization))
+    env = env_lib.make_env(setup.track, cfg.env_config())
     names = cfg.controllers
     n = cfg.episodes
     episode_keys = jax.random.split(jax.random.PRNGKey(cfg.seed), n)
@@ -161,6 +171,15 @@ def _details(names, n, final, records, env) -> dict:
     }
 
 
+def _measured_steps(active: np.ndarray, reason: np.ndarray) -> np.ndarray:
+    """``active (..., T)`` less the step on which an unstable episode diverged (its state
+    is NaN or absurd, and would turn the speed, mismatch and value statistics into NaN)."""
+    steps = active.shape[-1]
+    last = steps - 1 - np.argmax(active[..., ::-1], axis=-1)
+    diverged = (reason == events.UNSTABLE) & active.any(-1)
+    return active & ~((np.arange(steps) == last[..., None]) & diverged[..., None])
+
+
 def summarize(names, details, timing, disturbance_max, dt) -> dict:
     """Per-controller table (the paper's Table I columns plus diagnostics)."""
     reason, active = details["reason"], details["active"]
@@ -170,8 +189,9 @@ def summarize(names, details, timing, disturbance_max, dt) -> dict:
     ref = names.index("dualguard") if "dualguard" in names else 0
     comparable = np.all(completed, axis=0)
     out = {}
+    measured = _measured_steps(active, reason)
     for i, name in enumerate(names):
-        act = active[i]
+        act = measured[i]
         ratios = run_cost[i, comparable] / run_cost[ref, comparable]
         rel = float(np.mean(ratios)) if ratios.size else float("nan")
         rel_se = float(np.std(ratios, ddof=1) / math.sqrt(ratios.size)) if ratios.size > 1 else float("nan")

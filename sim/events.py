@@ -69,14 +69,29 @@ def lap_update(geom: TrackGeometry, length: float, state: LapState, xy, t) -> La
 
 
 def footprint_clearance(geom: TrackGeometry, corners) -> tuple[jax.Array, jax.Array]:
-    """Signed distance to the boundary of the worst footprint corner and where it is.
+    """How far the chassis is from leaving the track, and the worst point.
+
+    The chassis is the convex quadrilateral of its ``corners``. It has left the track
+    where a corner is off it, or where the boundary cuts into it between two corners
+    (the inner wall of a bend bulging into a side): then a boundary vertex lies inside
+    it, and its depth inside counts against the clearance. A straight boundary segment
+    cannot enter and leave through one side, so these two cases are all there are.
 
     Args:
-        corners: ``(4, 2)`` chassis corners in world ``(x, y)``.
+        corners: ``(4, 2)`` chassis corners in world ``(x, y)``, in order round it.
 
     Returns:
-        ``(clearance (), xy (2,))``: ``clearance < 0`` means the footprint left the track.
+        ``(clearance (), xy (2,))``: ``clearance < 0`` means the footprint left the track;
+        ``xy`` is the corner or boundary vertex furthest off it.
     """
     d = signed_distance(geom, corners)
     i = jnp.argmin(d)
-    return d[i], corners[i]
+    vertices = geom.bnd_a  # (N, 2): every vertex of both boundary loops starts a segment
+    edge = jnp.roll(corners, -1, axis=0) - corners
+    turn = jnp.sign(jnp.sum(corners[:, 0] * edge[:, 1] - corners[:, 1] * edge[:, 0]))  # +1 if CCW
+    normal = turn * jnp.stack([-edge[:, 1], edge[:, 0]], -1) / jnp.linalg.norm(edge, axis=-1, keepdims=True)
+    # (N, 4) signed distances of each vertex from each side (> 0 on the inner side)
+    depth = jnp.min(jnp.einsum("nkc,kc->nk", vertices[:, None, :] - corners[None], normal), axis=-1)
+    j = jnp.argmax(depth)
+    cut = depth[j] > 0
+    return jnp.where(cut, jnp.minimum(d[i], -depth[j]), d[i]), jnp.where(cut & (-depth[j] < d[i]), vertices[j], corners[i])

@@ -527,13 +527,19 @@ def footprint(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
     return (corners @ rot.T + pos)[:, :2]
 
 
+# No RC car moves this fast (m/s): a body speed beyond it is a simulation that blew up.
+MAX_HEALTHY_SPEED = 50.0
+
+
 def healthy(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
-    """``()`` bool: the state is finite and the car is upright (body z axis above 60 deg).
+    """``()`` bool: the state is finite, the car is upright (body z axis above 60 deg) and
+    slower than :data:`MAX_HEALTHY_SPEED`.
 
     A flag for jitted loops; a randomised model pushed past its stable range (e.g. a
-    tiny mass with a large gain) shows up here rather than as an exception.
+    tiny mass with a large gain) shows up here rather than as an exception, whether it
+    diverges to NaN or to a finite but absurd state (1e11 m away after one step).
     """
     data = state.data if isinstance(state, PlantState) else state
-    _, rot, _ = _root(plant, data)
+    _, rot, vel = _root(plant, data)
     finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
-    return finite & (rot[2, 2] > 0.5)
+    return finite & (rot[2, 2] > 0.5) & (jnp.sum(vel * vel) < MAX_HEALTHY_SPEED ** 2)

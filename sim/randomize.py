@@ -17,6 +17,14 @@ import jax.numpy as jnp
 from sim.plant import PlantParams
 
 _FIELDS = ("friction_scale", "mass_scale", "gain_scale", "lag_tau")
+SEED_LIMIT = 2 ** 32  # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would replay seed 0
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """``seed`` as an int in ``[0, 2**32)``, else a ValueError naming ``name``."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"{name} must be an integer in [0, 2**32), got {seed!r}")
+    return seed
 
 
 @dataclasses.dataclass(frozen=True)

@@ -204,6 +204,8 @@ def test_bad_inputs_raise_clear_errors(problem):
         controller_config("dual_guard", base)
     with pytest.raises(ValueError, match="unknown controller 'nope'"):
         parse_controllers("dualguard,nope")
+    with pytest.raises(ValueError, match="controller 'dualguard' named twice"):
+        parse_controllers("dualguard, obs_penalty,dualguard")
     with pytest.raises(ValueError, match="noise_std needs 2"):
         base.with_(noise_std=(0.1,))
     with pytest.raises(ValueError, match="unknown cost_source"):

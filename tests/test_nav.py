@@ -163,12 +163,12 @@ def test_nav_unwritable_out_fails_before_the_run(cache, capsys, where):
     assert not (cache / "cache").exists()  # it failed before the BRT solve
 
 
-def test_out_check_leaves_no_file_behind(tmp_path):
+def test_out_check_leaves_nothing_behind(tmp_path):
     from tools.common import check_writable
 
     out = tmp_path / "new" / "deeper" / "nav.json"
-    check_writable(out)
-    assert out.parent.is_dir() and list(out.parent.iterdir()) == []
+    assert check_writable(out) == out
+    assert list(tmp_path.iterdir()) == []  # neither a probe file nor the missing folders
 
 
 def test_nav_value_file_must_cover_the_arena(cache, capsys):

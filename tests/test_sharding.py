@@ -65,3 +65,12 @@ def test_bench_sim_shards_the_physics_over_two_devices(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     row = json.loads(done.stdout.strip().splitlines()[-1])
     assert (row["cars"], row["devices"], row["steps"]) == (4, 2, 2) and row["car_seconds_per_second"] > 0
+
+
+def test_padding_fills_any_device_count_from_one_episode():
+    from sim.closed_loop import pad_batch
+
+    keys = np.arange(6).reshape(3, 2)
+    np.testing.assert_array_equal(pad_batch(keys, 3), keys)
+    np.testing.assert_array_equal(pad_batch(keys, 8)[:, 0], [0, 2, 4, 0, 2, 4, 0, 2])
+    assert pad_batch(keys[:1], 8).shape == (8, 2)  # one episode on eight devices (was 2 rows)

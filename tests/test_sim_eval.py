@@ -155,9 +155,108 @@ def test_eval_config_refuses_bad_settings():
 
     for bad, message in ((dict(controllers=("dual_guard",)), "unknown controller 'dual_guard'"),
                          (dict(episodes=0), "episodes must be a positive integer"),
-                         (dict(backend="triton"), "unknown backend 'triton'; valid: auto, scan")):
+                         (dict(backend="triton"), "unknown backend 'triton'; valid: auto, scan"),
+                         (dict(controllers=("dualguard", "dualguard")), "controller named twice: dualguard"),
+                         (dict(seed=2 ** 32), r"seed must be an integer in \[0, 2\*\*32\), got 4294967296"),
+                         (dict(seed=-1), "seed must be an integer"),
+                         (dict(time_limit=-1.0), "time_limit must be positive"),
+                         (dict(obs_noise=(float("nan"), 0.0, 0.0, 0.0)), "obs_noise needs 4 finite values")):
         with pytest.raises(ValueError, match=message):
             EvalConfig(**bad)
     if jax.default_backend() != "gpu":
         with pytest.raises(ValueError, match="backend 'pallas' needs a GPU"):
             EvalConfig(backend="pallas")
+
+
+def _chassis(center, heading, length=0.34, width=0.19):
+    """Corners ``(4, 2)`` counter-clockwise of a rectangle centred at ``center``."""
+    t = np.array([np.cos(heading), np.sin(heading)])
+    n = np.array([-t[1], t[0]])
+    half = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
+    return np.array([center + a * 0.5 * length * t + b * 0.5 * width * n for a, b in half], np.float32)
+
+
+def test_footprint_clearance_sees_a_wall_between_two_corners():
+    """Chassis poses astride rc_lab's boundary: the clearance is below zero exactly where
+    some point of the chassis is off the track (checked on a dense grid over the chassis),
+    also where the inner wall of a bend cuts into a side with all four corners on track."""
+    track = load_track("rc_lab")
+    geom = track.to_jax()
+    rng = np.random.default_rng(0)
+    centers, headings = [], []
+    for loop in (np.asarray(track.left_boundary), np.asarray(track.right_boundary)):
+        i = rng.integers(0, len(loop), 200)
+        tangent = np.roll(loop, -1, 0)[i] - np.roll(loop, 1, 0)[i]
+        heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+        normal = np.stack([-np.sin(heading), np.cos(heading)], -1)  # either side of the wall
+        side = rng.choice([-1.0, 1.0], 200)[:, None]
+        # half of them along the wall with one side just across it, half anyhow near it
+        along = np.arange(200) < 100
+        offset = np.where(along[:, None], side * (0.095 - rng.uniform(-0.01, 0.02, (200, 1))),
+                          rng.normal(0, 0.12, (200, 1)))
+        centers.append(loop[i] + offset * normal)
+        headings.append(np.where(along, heading, rng.uniform(-np.pi, np.pi, 200)))
+    centers, headings = np.concatenate(centers), np.concatenate(headings)
+    corners = np.stack([_chassis(c, h) for c, h in zip(centers, headings)])
+    clearance, _ = jax.vmap(lambda c: events.footprint_clearance(geom, c))(jnp.asarray(corners))
+    a, b = np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41))
+    grid = (corners[:, None, 0] + a.reshape(-1, 1)[None] * (corners[:, None, 1] - corners[:, None, 0])
+            + b.reshape(-1, 1)[None] * (corners[:, None, 3] - corners[:, None, 0]))
+    dense = np.asarray(signed_distance(geom, jnp.asarray(grid, jnp.float32))).min(-1)
+    corner_only = np.asarray(signed_distance(geom, jnp.asarray(corners))).min(-1)
+    clearance = np.asarray(clearance)
+    sure = np.abs(dense) > 2e-3  # a grid of 41 x 41 points resolves the chassis to about 1 mm
+    np.testing.assert_array_equal(clearance[sure] < 0, dense[sure] < 0)
+    cut_sides = sure & (dense < 0) & (corner_only > 0)
+    assert cut_sides.sum() >= 3  # poses the corners alone would have let through
+    np.testing.assert_allclose(clearance[cut_sides], dense[cut_sides], atol=3e-3)
+
+
+def test_eval_refuses_a_bad_setting_before_the_brt_and_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    from tools.cli import main
+
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "new" / "ev"
+    assert main(["eval", "--track", "oval", "--time-limit", "-1", "--out", str(out)]) == 2
+    assert "time_limit must be positive" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no BRT solved, no output folder made
+
+
+def test_summary_leaves_out_the_step_on_which_an_episode_diverged():
+    from sim.evaluate import summarize
+
+    steps = 6
+    active = np.array([[[True] * 4 + [False] * 2, [True] * steps]])  # (1 controller, 2 episodes, T)
+    states = np.ones((1, 2, steps, 4))
+    states[0, 0, 3] = np.nan  # episode 0 diverged on its last active step
+    mismatch = np.full((1, 2, steps, 3), 0.05)
+    mismatch[0, 0, 3] = np.inf
+    details = {"reason": np.array([[events.UNSTABLE, events.TIME_LIMIT]]), "active": active,
+               "costs": np.ones((1, 2, steps)), "states": states, "mismatch": mismatch,
+               "values": np.where(np.isnan(states[..., 0]), np.nan, 0.5), "filtered": np.zeros((1, 2, steps)),
+               "sample_filtered": np.zeros((1, 2, steps)), "lap_times": np.full((1, 2, 1), np.nan),
+               "laps": np.zeros((1, 2)), "clearance": np.ones((1, 2)), "event_time": np.array([[0.1, 0.2]]),
+               "event_xy": np.array([[[1.0, 2.0], [np.nan, np.nan]]])}
+    row = summarize(["dualguard"], details, {"dualguard": {"median_ms": 1.0, "p90_ms": 1.0}}, (0.1, 0.1),
+                    0.02)["controllers"]["dualguard"]
+    assert row["speed_mps"] == 1.0 and row["min_value"] == 0.5
+    assert row["max_mismatch_mps"] == row["p95_mismatch_mps"] == 0.05
+    assert row["failures"] == 1 and row["failure_events"][0]["x"] == 1.0
+
+
+def test_a_diverged_episode_ends_unstable_where_the_car_last_was():
+    from sim import randomize
+
+    track = load_track("oval")
+    fragile = randomize.RandomizationConfig(mass_scale=(1e-3, 1e-3), gain_scale=(50.0, 50.0))
+    env = env_lib.make_env(track, env_lib.EnvConfig(laps=1, randomization=fragile))
+
+    def run(key):
+        state = env_lib.reset(env, key)
+        return jax.lax.scan(lambda s, _: (env_lib.step(env, s, jnp.array([1.4, 0.4])), None), state, None,
+                            length=20)[0]
+
+    final = jax.jit(run)(jax.random.PRNGKey(0))
+    assert int(final.reason) == events.UNSTABLE
+    xy = np.asarray(final.event_xy)
+    assert np.all(np.isfinite(xy)) and np.linalg.norm(xy - np.asarray(track.start_pose[:2])) < 1.0

@@ -24,14 +24,19 @@ class CommandError(Exception):
 
 def check_writable(path: pathlib.Path) -> pathlib.Path:
     """Fails before any work, with a CommandError naming ``path``, unless a file can be
-    written there: its folder (created if missing) must take a temporary file, and
-    ``path`` itself must not be a folder. Returns ``path``."""
+    written there: ``path`` must not be a folder, and the nearest folder above it that
+    exists must take a temporary file. Missing folders are not created here (a run that
+    fails later leaves none behind); the writer creates them. Returns ``path``."""
     path = pathlib.Path(path)
     if path.is_dir():
         raise CommandError(f"{path}: is a folder, not a file")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise CommandError(f"{path}: cannot write here ({folder} is not a folder)")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(prefix=f".{path.name}.", suffix=".probe", dir=path.parent):
+        with tempfile.NamedTemporaryFile(prefix=f".{path.name}.", suffix=".probe", dir=folder):
             pass
     except OSError as err:
         raise CommandError(f"{path}: cannot write here ({err.strerror or err})") from None

@@ -17,6 +17,7 @@ from dualguard.grid import ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid
+from sim.randomize import check_seed
 from sim.timing import plan_latencies
 from tools.common import (CommandError, check_new_file, device_description, dumps, mean_se, parse_threshold,
                           print_table, versions)
@@ -74,6 +75,7 @@ class NavCommand:
         if not (math.isfinite(self.pad) and self.pad >= 0):
             raise CommandError(f"--pad must be a finite number >= 0, got {self.pad}")
         nav.check_resolution(self.resolution, "--resolution")
+        check_seed(self.seed, "--seed")
 
     def run(self) -> int:
         self.validate()

@@ -82,9 +82,11 @@ class ViewCommand:
 
     def _live(self) -> int:
         from dualguard.track import load_track
+        from sim.randomize import check_seed
         from sim.viewer import app, render, server, steps
 
         threshold = parse_threshold(self.threshold)
+        check_seed(self.seed, "--seed")
         load_track(self.track)
         server.check_port(self.host, self.port)
         draw = render.DrawSettings(max_drawn=self.draw_rollouts, max_fps=self.max_fps)

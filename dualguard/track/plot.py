@@ -96,5 +96,5 @@ def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = 120) -> path
     path = pathlib.Path(path)
     buf = io.BytesIO()
     fig.savefig(buf, format=path.suffix.lstrip(".").lower() or "png", dpi=dpi)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue(), parents=True)
     return path

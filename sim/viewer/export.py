@@ -99,7 +99,7 @@ def export_html(r: Replay, path, max_rate_hz: float = MAX_RATE_HZ) -> pathlib.Pa
         raise ValueError(f"--export must name an .html file, got {str(path)!r}")
     if not path.parent.exists():
         raise FileNotFoundError(f"{path.parent}: no such directory for the exported replay")
-    atomic_write_bytes(path, replay_html(r, max_rate_hz).encode())
+    atomic_write_bytes(path, replay_html(r, max_rate_hz).encode(), parents=True)
     return path
 
 

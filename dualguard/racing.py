@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import shlex
 from typing import Callable
 
 import jax
@@ -156,9 +157,12 @@ def solve_track_brt(track: Track, settings: BrtSettings, progress: bool = True) 
     """Builds the failure set and solves its time-converged BRT; returns the grid and a report."""
     spec = brt_grid(track, settings.resolution, settings.headings)
     failure = failure_values(track, spec, settings.footprint)
+    on_track = failure > 0
+    if not on_track.any():
+        raise ValueError(f"{track.source or track.name}: no node of the BRT grid puts the car's footprint "
+                         f"(radius {settings.footprint.radius:g} m) on the track")
     values, report = solve_brt(settings.model, spec, failure - settings.pad, settings.solver,
                                progress=progress, label=f"BRT {track.name}")
-    on_track = failure > 0
     info = dict(report.to_dict(), track=track.name, safe_fraction=float(np.mean(values[on_track] > 0)),
                 on_track_cells=int(on_track.sum()))
     return ValueGrid.from_values(spec, values), info
@@ -170,8 +174,18 @@ def fingerprint_of(track: Track, settings: BrtSettings) -> str:
 
 
 def rebuild_hint(track: Track, settings: BrtSettings) -> str:
+    """The ``dualguard brt`` command that builds this BRT: the track by its shipped name, or
+    by the file it was read from."""
+    from dualguard.track import track_names, tracks_dir
+
+    where = track.name
+    source = pathlib.Path(track.source) if track.source else None
+    if source is not None and source.is_file() and source.resolve() != (tracks_dir() / f"{track.name}.json").resolve():
+        where = shlex.quote(str(source.resolve()))
+    elif track.name not in track_names():
+        where = shlex.quote(track.name)
     dx, dy = settings.model.disturbance_max
-    return (f"dualguard brt {track.name} --resolution {settings.resolution} --headings {settings.headings}"
+    return (f"dualguard brt {where} --resolution {settings.resolution} --headings {settings.headings}"
             f" --disturbance {dx:g} {dy:g}")
 
 
@@ -181,7 +195,7 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
     """The cached BRT of ``track`` (built if missing or stale when ``build``, else refused)."""
     recipe = settings.recipe(track)
     if not build:
-        hint = rebuild_hint(track, settings) + (f" --out {path} --rebuild" if path is not None else "")
+        hint = rebuild_hint(track, settings) + (f" --out {shlex.quote(str(path))} --rebuild" if path is not None else "")
         path = path if path is not None else cached_path(f"brt-{track.name}", recipe)
         return load_value_file(path, expected_fingerprint=fingerprint(recipe), rebuild_hint=hint)
 

@@ -145,7 +145,7 @@ def test_bench_sim_json(cache, capsys):
 def test_bench_brt_refuses_bad_repeats_and_no_tracks(capsys):
     """Checked before the first solve (a missed check would solve and return 0)."""
     small = ["bench", "brt", "--json", "--tracks", "oval", "--resolution", "0.2", "--headings", "16"]
-    for args, message in ((["--repeats", "0"], "--repeats must be at least 1, got 0"),
+    for args, message in ((["--repeats", "1"], "--repeats must be at least 2, got 1"),
                           (["--tracks"], "--tracks needs at least one value")):
         assert main(small + args) == 2
         captured = capsys.readouterr()

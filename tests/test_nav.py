@@ -119,6 +119,9 @@ def test_nav_badly_shaped_obstacle_file_names_the_file(cache, capsys, content, m
         (["--pad", "nan"], "--pad must be a finite number >= 0, got nan"),
         (["--num-obstacles", "-1"], "--num-obstacles must be >= 1, got -1"),
         (["--num-obstacles", "0"], "--num-obstacles must be >= 1, got 0"),
+        (["--temperature", "0"], "temperature must be positive and finite, got 0.0"),
+        (["--noise-std", "nan"], "noise_std needs 1 finite values >= 0"),
+        (["--seed", "-1"], "--seed must be an integer in [0, 2**32), got -1"),
     ],
 )
 def test_nav_bad_numeric_options_fail_before_the_solve(cache, capsys, extra, message):

@@ -162,3 +162,22 @@ def test_an_unconverged_brt_is_loaded_with_a_warning(tmp_path, monkeypatch):
     said.clear()
     racing.load_setup("oval", COARSE, log=said.append)
     assert not any("warning" in line for line in said)
+
+
+def test_rebuild_hint_names_a_track_file_that_loads(tmp_path):
+    import shlex
+
+    from dualguard.track import tracks_dir
+
+    copy = tmp_path / "my track.json"
+    data = json.loads((tracks_dir() / "oval.json").read_text())
+    copy.write_text(json.dumps(dict(data, name="mytrack")))
+    args = shlex.split(racing.rebuild_hint(load_track(copy), COARSE))
+    assert args[:2] == ["dualguard", "brt"] and load_track(args[2]).name == "mytrack"
+    assert shlex.split(racing.rebuild_hint(load_track("oval"), COARSE))[2] == "oval"
+
+
+def test_a_footprint_that_fits_nowhere_is_refused_before_the_solve():
+    wide = dataclasses.replace(COARSE, footprint=racing.Footprint(radius=3.0))
+    with pytest.raises(ValueError, match="no node of the BRT grid puts the car's footprint .*radius 3 m.* on the track"):
+        racing.solve_track_brt(load_track("oval"), wide, progress=False)

@@ -238,13 +238,14 @@ class BrtBench:
     accuracy: Literal["low", "medium", "high", "very_high"] = "medium"
     """hj_reachability scheme."""
     repeats: int = 2
-    """Solves per track; the first is cold (includes compilation)."""
+    """Solves per track, at least 2: the first is cold (includes compilation, reported as
+    cold_seconds); seconds is the fastest of the others."""
 
     def run(self) -> int:
         import time
 
         _some("--tracks", self.tracks)
-        _at_least("--repeats", (self.repeats,))
+        _at_least("--repeats", (self.repeats,), 2)
 
         from dualguard import racing
         from dualguard.reach import SolverConfig
@@ -263,7 +264,7 @@ class BrtBench:
                 times.append(time.perf_counter() - t0)
             row = {"track": name, "cells": info["cells"], "grid_shape": info["grid_shape"],
                    "backend": dev["backend"], "device": dev["device"], "accuracy": self.accuracy,
-                   "seconds": min(times[1:]) if len(times) > 1 else times[0], "cold_seconds": times[0],
+                   "seconds": min(times[1:]), "cold_seconds": times[0],
                    "converged": info["converged"], "horizon": info["horizon"], "max_change": info["max_change"],
                    "safe_fraction": info["safe_fraction"]}
             rows.append(row)

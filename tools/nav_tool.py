@@ -76,6 +76,13 @@ class NavCommand:
             raise CommandError(f"--pad must be a finite number >= 0, got {self.pad}")
         nav.check_resolution(self.resolution, "--resolution")
         check_seed(self.seed, "--seed")
+        self.planner_config(0.0)  # --temperature and --noise-std, before the BRT solve
+
+    def planner_config(self, threshold: float) -> mppi.MPPIConfig:
+        """The settings every controller is built from."""
+        return mppi.MPPIConfig(model=nav.default_model(), samples=self.samples, horizon=self.horizon, dt=0.02,
+                               temperature=self.temperature, noise_std=(self.noise_std,),
+                               filter_threshold=threshold)
 
     def run(self) -> int:
         self.validate()
@@ -91,9 +98,7 @@ class NavCommand:
         if threshold is None:
             threshold = round(filters.recommended_threshold(guard, model, 0.02), 4)
         starts, goals = nav.sample_episodes(world, guard, self.episodes, self.seed)
-        base = mppi.MPPIConfig(model=model, samples=self.samples, horizon=self.horizon, dt=0.02,
-                               temperature=self.temperature, noise_std=(self.noise_std,),
-                               filter_threshold=threshold)
+        base = self.planner_config(threshold)
         results = {}
         from tqdm.auto import tqdm
 

@@ -45,24 +45,25 @@ def _check_interval(name: str, lo: float, hi: float) -> None:
         raise ValueError(f"{name} must satisfy finite lo <= hi, got [{lo!r}, {hi!r}]")
 
 
-def _coerce_fields(model, scalars: tuple[str, ...], vectors: dict[str, int]) -> None:
-    """Stores each named field of a frozen ``model`` as a float (``scalars``) or a tuple of
-    ``n`` floats (``vectors``), so a model built from lists or NumPy numbers stays hashable
-    (it is a static jit argument); anything else raises a ValueError naming the field."""
+def coerce_number_fields(obj, scalars: tuple[str, ...], vectors: dict[str, int] | None = None) -> None:
+    """Stores each named field of a frozen dataclass ``obj`` as a float (``scalars``) or a
+    tuple of ``n`` floats (``vectors``), so settings built from lists, ints or NumPy numbers
+    stay hashable (a static jit argument) and fingerprint alike (``15`` and ``15.0`` are one
+    setting); anything else raises a ValueError naming the field."""
     for name in scalars:
-        value = getattr(model, name)
+        value = getattr(obj, name)
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
             raise ValueError(f"{name} must be a number, got {value!r}")
-        object.__setattr__(model, name, float(value))
-    for name, n in vectors.items():
-        value = getattr(model, name)
+        object.__setattr__(obj, name, float(value))
+    for name, n in (vectors or {}).items():
+        value = getattr(obj, name)
         try:
             items = tuple(float(v) for v in value)
         except (TypeError, ValueError):
             raise ValueError(f"{name} must be {n} numbers, got {value!r}") from None
         if len(items) != n:
             raise ValueError(f"{name} needs {n} entries, got {len(items)}: {value!r}")
-        object.__setattr__(model, name, items)
+        object.__setattr__(obj, name, items)
 
 
 class _Model:
@@ -203,7 +204,7 @@ class KinematicBicycle(_Model):
     nd = 2
 
     def __post_init__(self):
-        _coerce_fields(self, ("wheelbase",), {"speed_range": 2, "steer_range": 2, "disturbance_max": self.nd})
+        coerce_number_fields(self, ("wheelbase",), {"speed_range": 2, "steer_range": 2, "disturbance_max": self.nd})
         _check_positive("wheelbase", self.wheelbase)
         _check_interval("speed_range", *self.speed_range)
         _check_interval("steer_range", *self.steer_range)
@@ -265,7 +266,7 @@ class DubinsCar(_Model):
     nd = 2
 
     def __post_init__(self):
-        _coerce_fields(self, ("speed", "turn_rate_max"), {"disturbance_max": self.nd})
+        coerce_number_fields(self, ("speed", "turn_rate_max"), {"disturbance_max": self.nd})
         _check_positive("speed", self.speed)
         _check_positive("turn_rate_max", self.turn_rate_max)
         self._check_common()

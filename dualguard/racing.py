@@ -24,7 +24,7 @@ import numpy as np
 
 from dualguard import mppi, reach
 from dualguard.cache import cached_path, cached_value_file
-from dualguard.dynamics import KinematicBicycle
+from dualguard.dynamics import KinematicBicycle, coerce_number_fields
 from dualguard.grid import GridField, GridSpec, ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
 from dualguard.track import Track, load_track
@@ -45,6 +45,7 @@ class Footprint:
     offset: float = 0.1175
 
     def __post_init__(self):
+        coerce_number_fields(self, ("radius", "offset"))
         if not (math.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"footprint radius must be positive, got {self.radius!r}")
         if not (math.isfinite(self.offset) and self.offset >= 0):
@@ -145,6 +146,9 @@ class BrtSettings:
     headings: int = 64
     solver: SolverConfig = SolverConfig()
     pad: float = 0.0
+
+    def __post_init__(self):
+        coerce_number_fields(self, ("resolution", "pad"))
 
     def recipe(self, track: Track) -> dict:
         spec = brt_grid(track, self.resolution, self.headings)

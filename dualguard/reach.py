@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dualguard.dynamics import coerce_number_fields
 from dualguard.grid import GridSpec
 
 ACCURACIES = ("low", "medium", "high", "very_high")
@@ -59,6 +60,7 @@ class SolverConfig:
     def __post_init__(self):
         if self.accuracy not in ACCURACIES:
             raise ValueError(f"unknown accuracy {self.accuracy!r}; valid: {', '.join(ACCURACIES)}")
+        coerce_number_fields(self, ("time_chunk", "tolerance", "max_horizon", "cfl", "band"))
         for name in ("time_chunk", "tolerance", "max_horizon", "cfl", "band"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

@@ -181,3 +181,13 @@ def test_a_footprint_that_fits_nowhere_is_refused_before_the_solve():
     wide = dataclasses.replace(COARSE, footprint=racing.Footprint(radius=3.0))
     with pytest.raises(ValueError, match="no node of the BRT grid puts the car's footprint .*radius 3 m.* on the track"):
         racing.solve_track_brt(load_track("oval"), wide, progress=False)
+
+
+def test_equal_settings_given_as_ints_share_one_fingerprint():
+    track = load_track("oval")
+    given = racing.BrtSettings(resolution=0.1, headings=32, pad=0,
+                               solver=SolverConfig(max_horizon=15, time_chunk=0.25, band=0.1),
+                               footprint=racing.Footprint(radius=0.2, offset=0.1175))
+    assert racing.fingerprint_of(track, given) == racing.fingerprint_of(track, COARSE)
+    with pytest.raises(ValueError, match="pad must be a number, got 'none'"):
+        racing.BrtSettings(pad="none")

@@ -7,6 +7,7 @@ import pytest
 import shapely
 
 from dualguard.track import CarEnvelope, Track, TrackError, closed_path, generate_track, resample_closed
+from dualguard.track.generate import _straightest_index
 from dualguard.track.geometry import drivability
 
 SIZE, WIDTHS, LENGTHS = (8.0, 6.0), (0.9, 1.3), (14.0, 30.0)
@@ -54,6 +55,15 @@ def test_generator_options_and_failures():
         generate_track(1, size=(3.0, 3.0), max_attempts=5)
     with pytest.raises(ValueError, match="width_min <= width_max"):
         generate_track(0, width_range=(1.3, 0.9))
+
+
+def test_loops_shorter_than_the_straightest_metre():
+    # 10 points 5 cm apart: a 0.5 m loop, shorter than the 1 m window.
+    assert 0 <= _straightest_index(np.r_[np.ones(7), 0.0, np.ones(2)], 0.05) < 10
+    assert _straightest_index(np.zeros(1), 0.05) == 0
+    with pytest.raises(TrackError, match=r"generate_track\(seed=5\): no valid track in 200 attempts; last "
+                       r"rejection: lap length 0.\d+ m outside \[14.0, 30.0\]"):
+        generate_track(5, size=(1.0, 1.0), width_range=(0.9, 0.95))
 
 
 def test_resample_closed_circle():

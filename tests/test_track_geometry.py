@@ -102,6 +102,22 @@ def test_invalid_inputs(kwargs, match):
     assert str(e.value).startswith("bad.json: ")
 
 
+def test_far_tracks_are_refused_with_a_recentre_hint():
+    # float32 device queries lose millimetres past 1e4 m (and the sign past 1e5 m), so a
+    # georeferenced track must be recentred before use.
+    t = TRACKS["rc_lab"]
+    assert np.abs(t.bounds).max() < 10.0
+    near = Track("near", t.centerline + [9e3, -9e3], t.width_left, t.width_right)
+    assert near.length == pytest.approx(t.length)
+    offset = np.array([5.0e5, 2.0e6])
+    with pytest.raises(TrackError, match=r"^utm.json: the track reaches 2e\+06 m from the origin, beyond "
+                       r"the 10000 m .*recentre it \(e\.g\. subtract its centroid x=500000, y=2e\+06\)$"):
+        Track("utm", t.centerline - t.centerline.mean(axis=0) + offset, t.width_left, t.width_right,
+              source="utm.json")
+    with pytest.raises(TrackError, match="track 'edge': the track reaches 1.*recentre"):
+        Track("edge", t.centerline + [1e4 - 0.05, 0.0], t.width_left, t.width_right)
+
+
 @pytest.mark.parametrize("name", ["../escaped", "a/b", ".hidden", "", "my track"])
 def test_track_names_name_files_so_no_paths(name):
     with pytest.raises(TrackError, match="the track name must be letters, digits"):

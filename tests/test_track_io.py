@@ -154,3 +154,65 @@ def test_save_failure_leaves_nothing(tmp_path):
     with pytest.raises(FileNotFoundError):
         save_track(t, tmp_path / "missing" / "t.json")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_bom_is_dropped_and_a_numeric_first_line_is_data(tmp_path):
+    c = circle(3.0, 40)
+    for name, header in (("bom.csv", ""), ("headed.csv", "x,y,w_left,w_right\n")):
+        p = tmp_path / name
+        p.write_text(header + rows(c), encoding="utf-8-sig")
+        t = read_csv(p)
+        assert t.num_points == 40
+        np.testing.assert_array_equal(t.centerline[0], c[0])
+    p = save_track(load_track("oval"), tmp_path / "oval.json")
+    p.write_text(p.read_text(), encoding="utf-8-sig")
+    assert read_json(p).fingerprint() == load_track("oval").fingerprint()
+
+
+def test_typo_in_first_row_is_not_a_header(importer):
+    text = rows(circle(3.0, 40))
+    assert text.startswith("3.0,0.0,0.5,0.5\n")
+    importer(text.replace(",0.5,", ",O.5,", 1), r"in.csv:1: expected comma-separated numbers, got '3.0,0.0,O.5,0.5'")
+
+
+def semicircle(radius, n):
+    th = np.pi * np.arange(n) / (n - 1)
+    return np.stack([radius * np.cos(th), radius * np.sin(th)], axis=1)
+
+
+@pytest.mark.parametrize("spacing", [None, 0.05])
+def test_open_centre_line_is_refused(tmp_path, spacing):
+    p = tmp_path / "stage.csv"
+    p.write_text("# an open stage, not a loop\n" + rows(semicircle(5.0, 80)))
+    with pytest.raises(TrackError, match=r"stage.csv: the centre line is not a closed loop: the gap from the last "
+                       r"point \(line 81\) back to the first \(line 2\) is 10 m, 50.3 times the median spacing "
+                       r"0.1988 m; the track must be a closed loop"):
+        read_csv(p, spacing=spacing)
+
+
+def test_closed_loops_with_long_segments_still_load(tmp_path):
+    # A stadium given by its bends and one point mid-straight: the closing segment (3 m) is
+    # ten times the median spacing but shorter than the other straight (6 m).
+    right = semicircle(2.0, 21) @ [[0, -1], [1, 0]] + [3.0, 0.0]
+    stadium = np.concatenate([[[0.0, -2.0]], right, -right])
+    p = tmp_path / "stadium.csv"
+    p.write_text(rows(stadium))
+    t = read_csv(p)
+    assert t.num_points == 43 and t.length == pytest.approx(12 + 4 * np.pi, rel=1e-2)
+
+
+@pytest.mark.parametrize("eps", [1e-8, 1e-6, 1e-4, 1e-3])
+def test_nearly_repeated_first_point_is_dropped(tmp_path, eps):
+    th = 2 * np.pi * np.arange(60) / 60
+    pts = np.stack([10 * np.cos(th), 6 * np.sin(th)], axis=1)
+    ref = tmp_path / "ref.csv"
+    ref.write_text(rows(pts))
+    p = tmp_path / "t.csv"
+    p.write_text(rows(np.concatenate([pts, pts[:1] + [eps, 0.0]])))
+    for spacing in (None, 0.05):
+        assert read_csv(p, spacing=spacing).fingerprint() == read_csv(ref, spacing=spacing).fingerprint()
+
+
+def test_clockwise_is_refused_for_csv(importer):
+    importer(rows(circle(2.0, 40)), r"in.csv: clockwise applies to mesh files only; a CSV track drives in the "
+             r"order of its rows", clockwise=True)

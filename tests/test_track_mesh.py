@@ -1,5 +1,7 @@
 """Surface and wall meshes, and recovering a track from a surface mesh."""
 
+import tracemalloc
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +9,7 @@ import pytest
 import trimesh
 
 from dualguard.track import TrackError, generate_track, load_file, load_track, project
-from dualguard.track.mesh import boundary_meshes, surface_mesh, track_from_mesh
+from dualguard.track.mesh import _ray_distance, boundary_meshes, surface_mesh, track_from_mesh
 from tools.track_tool import TrackImport, run_import
 
 
@@ -124,3 +126,58 @@ def test_unreadable_mesh(tmp_path):
     p.write_bytes(b"\x00not a mesh")
     with pytest.raises(TrackError, match="junk.stl: "):
         load_file(p)
+
+
+def test_y_up_mesh_is_refused(tmp_path):
+    m = surface_mesh(load_track("oval"))
+    m.vertices = np.asarray(m.vertices)[:, [0, 2, 1]] * [1, 1, -1]
+    path = tmp_path / "oval_yup.glb"
+    m.export(path)
+    out = tmp_path / "oval.json"
+    with pytest.raises(TrackError, match=r"oval_yup.glb: the surface does not lie in the x-y plane \(only 0.0% of its "
+                       r"area faces along z\); a track mesh must be flat with z up"):
+        run_import(TrackImport(file=path, out=out))
+    assert not out.exists()
+    tilted = surface_mesh(load_track("oval"))
+    tilted.apply_transform(trimesh.transformations.rotation_matrix(np.radians(10), [1, 0, 0]))
+    assert track_from_mesh(tilted).length == pytest.approx(load_track("oval").length, rel=0.02)
+
+
+def test_track_smaller_than_the_straightest_metre():
+    m = surface_mesh(load_track("oval"))
+    m.apply_scale(0.01)
+    with pytest.raises(TrackError, match="mesh: corner too tight for the car"):
+        track_from_mesh(m)
+
+
+def test_mesh_spacing_zero_is_refused(tmp_path):
+    path = tmp_path / "oval.stl"
+    surface_mesh(load_track("oval")).export(path)
+    out = tmp_path / "oval.json"
+    with pytest.raises(TrackError, match=r"oval.stl: spacing must be a positive number of metres, got 0.0"):
+        run_import(TrackImport(file=path, out=out, spacing=0.0))
+    with pytest.raises(TrackError, match=r"mesh: control_spacing must be a positive number of metres, got nan"):
+        track_from_mesh(surface_mesh(load_track("oval")), control_spacing=float("nan"))
+    assert not out.exists()
+
+
+def test_ray_distance_is_blocked_and_exact():
+    rng = np.random.default_rng(0)
+    th = 2 * np.pi * np.arange(1000) / 1000
+    loop = np.stack([10 * np.cos(th), 6 * np.sin(th)], axis=1)
+    points = rng.uniform(-4, 4, (6000, 2))
+    phi = rng.uniform(0, 2 * np.pi, 6000)
+    dirs = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    tracemalloc.start()
+    got = _ray_distance(points, dirs, loop)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 100e6, f"{peak / 1e6:.0f} MB for 6000 rays against 1000 segments"
+    e = np.roll(loop, -1, axis=0) - loop
+    for i in range(0, 6000, 97):
+        w = loop - points[i]
+        den = dirs[i, 0] * e[:, 1] - dirs[i, 1] * e[:, 0]
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+        u = (w[:, 0] * dirs[i, 1] - w[:, 1] * dirs[i, 0]) / den
+        assert got[i] == np.where((t > 0) & (u >= 0) & (u < 1), t, np.inf).min()
+    assert np.isfinite(got).all()

@@ -109,9 +109,9 @@ class TrackImport:
     format: Literal["auto", "tum", "xy"] = "auto"
     """CSV layout: tum (x_m,y_m,w_tr_right_m,w_tr_left_m), xy (x,y[,w_left,w_right]) or auto."""
     spacing: float | None = 0.05
-    """Resample the centre line at this spacing (metres); none keeps the CSV points."""
+    """Resample the centre line at this spacing (metres); none keeps the CSV points (a mesh then gets 0.05)."""
     clockwise: bool = False
-    """Mesh only: drive clockwise (counter-clockwise puts the infield on the left)."""
+    """Mesh only: drive clockwise (counter-clockwise puts the infield on the left); a CSV drives in its row order."""
     force: bool = False
     """Overwrite an existing output file."""
 
@@ -126,8 +126,12 @@ def run_import(cfg: TrackImport) -> int:
     if src.suffix.lower() in MESH_SUFFIXES:
         if cfg.scale != 1.0 or cfg.width is not None or cfg.format != "auto":
             raise TrackError(f"{src}: scale, width and format apply to CSV files only")
-        track = load_file(src, name=cfg.name, clockwise=cfg.clockwise, spacing=cfg.spacing or 0.05)
+        spacing = 0.05 if cfg.spacing is None else cfg.spacing
+        track = load_file(src, name=cfg.name, clockwise=cfg.clockwise, spacing=spacing)
     elif src.suffix.lower() == ".csv":
+        if cfg.clockwise:
+            raise TrackError(f"{src}: clockwise applies to mesh files only; a CSV track drives in the order of "
+                             f"its rows (reverse them to drive the other way)")
         track = load_file(src, format=cfg.format, scale=cfg.scale, width=cfg.width, name=cfg.name,
                           spacing=cfg.spacing)
     else:

@@ -137,7 +137,12 @@ def track_from_controls(name: str, controls: np.ndarray, width_left=0.5, width_r
 
 
 def _straightest_index(curvature: np.ndarray, spacing: float) -> int:
-    window = max(1, int(round(1.0 / spacing)))
+    """Index of the middle of the straightest metre of a closed loop.
+
+    ``curvature (N,)`` at points about ``spacing`` apart; the least mean ``|curvature|``
+    over a window of one metre (the whole loop when it is shorter) picks the index.
+    """
+    window = min(len(curvature), max(1, int(round(1.0 / spacing))))
     kernel = np.ones(window) / window
     k = np.abs(curvature)
     smooth = np.convolve(np.concatenate([k[-window:], k, k[:window]]), kernel, mode="same")[window:-window]
@@ -223,15 +228,15 @@ def generate_track(seed: int, *, size: tuple[float, float] = (8.0, 6.0),
     for _ in range(max_attempts):
         pts = _random_loop(rng, (sx, sy), wmax, num_lobes, spacing)
         width = _random_width(rng, pts, wmin, wmax)
-        _, normal, curvature = vertex_frames(pts)
-        start = _straightest_index(curvature, spacing)
-        pts, width, normal = (np.roll(a, -start, axis=0) for a in (pts, width, normal))
         length = float(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1).sum())
-        both = np.concatenate([pts + 0.5 * width[:, None] * normal, pts - 0.5 * width[:, None] * normal])
-        lo, hi = both.min(axis=0), both.max(axis=0)
         if not lmin <= length <= lmax:
             last = f"lap length {length:.2f} m outside [{lmin}, {lmax}]"
             continue
+        _, normal, curvature = vertex_frames(pts)
+        start = _straightest_index(curvature, spacing)
+        pts, width, normal = (np.roll(a, -start, axis=0) for a in (pts, width, normal))
+        both = np.concatenate([pts + 0.5 * width[:, None] * normal, pts - 0.5 * width[:, None] * normal])
+        lo, hi = both.min(axis=0), both.max(axis=0)
         if np.any(hi - lo > (sx, sy)):
             last = f"footprint {hi[0] - lo[0]:.2f} x {hi[1] - lo[1]:.2f} m exceeds size {sx} x {sy}"
             continue

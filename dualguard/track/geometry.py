@@ -26,6 +26,9 @@ import numpy as np
 
 MIN_POINTS = 8
 DEFAULT_MARGIN = 0.1
+# Farthest a track may reach from the origin, metres: float32 (the device geometry) then
+# still resolves about 1 mm; at 1e5 m signed distances are off by centimetres.
+MAX_COORD = 1.0e4
 _RASTER_CHUNK = 16384
 _RUN = 16
 _PAIR_BATCH = 2048
@@ -279,6 +282,17 @@ def _first_crossing(a0, a1, b0, b1, same: bool) -> tuple[int, int, np.ndarray] |
     return i, j, a0[i] + o1 / (o1 - o2) * (a1[i] - a0[i])
 
 
+def _check_reach(centerline: np.ndarray, width_left: np.ndarray, width_right: np.ndarray, src: str) -> None:
+    """Raises :class:`TrackError` when the track (centre line ``(N, 2)`` plus the widest
+    side ``(N,)``) reaches farther than ``MAX_COORD`` from the origin on either axis."""
+    reach = float(np.abs(centerline).max() + max(width_left.max(), width_right.max()))
+    if reach > MAX_COORD:
+        cx, cy = centerline.mean(axis=0)
+        raise TrackError(f"{src}: the track reaches {reach:.6g} m from the origin, beyond the {MAX_COORD:g} m "
+                         f"within which float32 device queries stay accurate; recentre it (e.g. subtract its "
+                         f"centroid x={cx:.6g}, y={cy:.6g})")
+
+
 def _closed(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return points, np.roll(points, -1, axis=0)
 
@@ -302,8 +316,11 @@ class Track:
       source: where the data came from (a file path); error messages start with it.
 
     Construction raises :class:`TrackError` unless the centre line is finite and simple,
-    widths are positive, both boundaries are simple and disjoint and every corner passes
-    :func:`check_drivable` with the default car and margin. Equality is identity; use
+    widths are positive, the track stays within ``MAX_COORD`` (1e4 m) of the origin,
+    both boundaries are simple and disjoint and every corner passes
+    :func:`check_drivable` with the default car and margin. Far tracks (e.g. in UTM
+    coordinates) are refused rather than moved, so a track's coordinates are always the
+    caller's; recentre them first (subtract the centroid). Equality is identity; use
     :meth:`fingerprint` to compare geometry.
     """
 
@@ -342,6 +359,7 @@ class Track:
                 i = int(np.argmax(arr <= 0))
                 raise TrackError(f"{src}: the {label} width must be positive, got {arr[i]!r} at index {i} "
                                  f"(x={c[i, 0]:.3f}, y={c[i, 1]:.3f})", xy=tuple(map(float, c[i])))
+        _check_reach(c, wl, wr, src)
         seg = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
         if (seg < 1e-9).any():
             i = int(np.argmax(seg < 1e-9))

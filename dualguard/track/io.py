@@ -6,11 +6,15 @@ Formats:
   "width_left": [...], "width_right": [...]}``.
 * TUM CSV: ``# x_m,y_m,w_tr_right_m,w_tr_left_m`` then one ``x,y,w_right,w_left`` row
   per point (note: right width first).
-* Plain CSV: ``x,y`` or ``x,y,w_left,w_right`` rows, an optional non-numeric header.
+* Plain CSV: ``x,y`` or ``x,y,w_left,w_right`` rows, an optional header line none of
+  whose cells is a number.
 
-In both CSV formats lines starting with ``#`` are comments and a last point equal to
-the first is dropped. Every reader raises :class:`TrackError` naming the file; writers
-are atomic, so a failed write leaves nothing behind.
+In both CSV formats lines starting with ``#`` are comments, a UTF-8 byte-order mark is
+dropped and the centre line must be a closed loop: a last point within 1% of the
+median spacing of the first is taken as the first repeated and dropped, and a closing
+gap more than 4 times the median spacing (and longer than every other segment) is
+refused as an open line. Every reader raises :class:`TrackError` naming the file;
+writers are atomic, so a failed write leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -29,11 +33,16 @@ from dualguard.track.geometry import Track, TrackError, name_from_stem
 
 CsvFormat = Literal["auto", "tum", "xy"]
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
+# Closing gaps, as fractions of the median spacing: below REPEAT the last point is the
+# first repeated; above OPEN (and longer than every other segment) the line is open.
+_CLOSE_REPEAT = 1e-2
+_CLOSE_OPEN = 4.0
 
 
 def _read_text(path: pathlib.Path) -> str:
     try:
-        return path.read_text(encoding="utf-8")
+        # utf-8-sig drops the byte-order mark that spreadsheet programs write.
+        return path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as e:
         raise TrackError(f"{path}: cannot read file ({e})") from None
 
@@ -54,7 +63,7 @@ def _parse_csv(path: pathlib.Path, fmt: CsvFormat) -> tuple[np.ndarray, list[int
         try:
             values = [float(c) for c in cells]
         except ValueError:
-            if not rows and not header_seen:
+            if not rows and not header_seen and not any(_is_number(c) for c in cells):
                 header_seen = True
                 if fmt == "auto" and "w_tr_right" in line:
                     resolved = "tum"
@@ -77,6 +86,34 @@ def _parse_csv(path: pathlib.Path, fmt: CsvFormat) -> tuple[np.ndarray, list[int
         raise TrackError(f"{path}: TUM format needs 4 columns x_m,y_m,w_tr_right_m,w_tr_left_m, got "
                          f"{data.shape[1]}")
     return data, lines, resolved
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def _closed_loop(path: pathlib.Path, xy: np.ndarray, lines: list[int]) -> np.ndarray:
+    """Indices of the rows ``xy (K, 2)`` that form the closed loop: a repeated first point
+    at the end is dropped; an open line raises :class:`TrackError`."""
+    keep = np.arange(len(xy))
+    if len(xy) < 3:
+        return keep
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    median = float(np.median(step))
+    if np.linalg.norm(xy[-1] - xy[0]) <= _CLOSE_REPEAT * median:
+        keep, step = keep[:-1], step[:-1]
+        median = float(np.median(step))
+    gap = float(np.linalg.norm(xy[keep[-1]] - xy[0]))
+    if gap > _CLOSE_OPEN * median and gap > step.max():
+        raise TrackError(f"{path}: the centre line is not a closed loop: the gap from the last point (line "
+                         f"{lines[keep[-1]]}) back to the first (line {lines[0]}) is {gap:.4g} m, "
+                         f"{gap / median:.1f} times the median spacing {median:.4g} m; the track must be a "
+                         f"closed loop (the last point joins the first)")
+    return keep
 
 
 def _located(err: TrackError, path: pathlib.Path, points: np.ndarray, lines: list[int], scale: float) -> TrackError:
@@ -108,8 +145,8 @@ def read_csv(path: str | os.PathLike, *, format: CsvFormat = "auto", scale: floa
     if width is not None and not (math.isfinite(width) and width > 0):
         raise TrackError(f"{path}: width must be positive, got {width!r}")
     data, lines, fmt = _parse_csv(path, format)
-    if len(data) > 1 and np.allclose(data[0, :2], data[-1, :2], rtol=0, atol=1e-9 * max(1.0, np.abs(data).max())):
-        data, lines = data[:-1], lines[:-1]
+    keep = _closed_loop(path, data[:, :2] * scale, lines)
+    data, lines = data[keep], [lines[i] for i in keep]
     xy = data[:, :2] * scale
     if width is not None:
         wl = wr = np.full(len(data), width / 2.0)

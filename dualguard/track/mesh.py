@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import pathlib
 
@@ -10,6 +11,12 @@ import trimesh
 
 from dualguard.track.generate import DEFAULT_SPACING, _straightest_index, resample_closed
 from dualguard.track.geometry import Track, TrackError, name_from_stem, vertex_frames
+
+# Least share of a surface's area that must face up (area projected on z = 0 over true
+# area); a flat track in the x-y plane has 1, a Y-up (glTF) one 0.
+_MIN_UP_SHARE = 0.5
+# Ray-segment pairs per block of _ray_distance, bounding its work arrays (~8 MB each).
+_RAY_BLOCK = 1_000_000
 
 
 def surface_mesh(track: Track) -> trimesh.Trimesh:
@@ -157,8 +164,16 @@ def _closest_on_loop(points: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, 
 
 
 def _ray_distance(points: np.ndarray, dirs: np.ndarray, loop: np.ndarray) -> np.ndarray:
-    """Distance ``(M,)`` along unit rays ``points + t dirs`` to their first hit on a closed
-    polyline (``inf`` where a ray misses)."""
+    """Distance ``(M,)`` along unit rays ``points + t dirs`` (``(M, 2)`` each) to their
+    first hit on a closed polyline ``loop (L, 2)`` (``inf`` where a ray misses), in blocks
+    of rays so memory stays ``O(L)``."""
+    block = max(1, _RAY_BLOCK // len(loop))
+    return np.concatenate([_ray_block(points[s:s + block], dirs[s:s + block], loop)
+                           for s in range(0, len(points), block)])
+
+
+def _ray_block(points: np.ndarray, dirs: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """:func:`_ray_distance` of one block of rays, ``(B,)``."""
     a, e = loop, np.roll(loop, -1, axis=0) - loop
     w = a[None] - points[:, None]
     denom = dirs[:, None, 0] * e[None, :, 1] - dirs[:, None, 1] * e[None, :, 0]
@@ -183,8 +198,10 @@ def track_from_mesh(mesh_or_path: trimesh.Trimesh | str | os.PathLike, *, name: 
     """Recovers a track from a triangle mesh of its drivable surface.
 
     The mesh (any format trimesh reads, projected onto ``z = 0``) must be one band with
-    exactly two boundary loops. The outer loop is sampled finely and each sample is
-    paired with its closest point on the inner loop; the midpoints, sampled every
+    exactly two boundary loops, lying in the x-y plane with z up: a surface of which less
+    than half the area faces up (e.g. a Y-up glTF file) is refused, not rotated, since
+    which axis is up is not in the file. The outer loop is sampled finely and each
+    sample is paired with its closest point on the inner loop; the midpoints, sampled every
     ``control_spacing`` metres, are then centred along their normals between the two
     loops (four passes) and splined at ``spacing``. Each width is half the chord along
     the normal, matching the offset model of :class:`Track` (a mesh has no centre line,
@@ -203,8 +220,10 @@ def track_from_mesh(mesh_or_path: trimesh.Trimesh | str | os.PathLike, *, name: 
     is_path = not isinstance(mesh_or_path, trimesh.Trimesh)
     source = str(mesh_or_path) if is_path else "mesh"
     name = name or (name_from_stem(pathlib.Path(mesh_or_path).stem) if is_path else "mesh")
+    _check_positive(source, spacing=spacing, control_spacing=control_spacing)
     verts, faces = _weld(_load(mesh_or_path, source))
     loops = [verts[lp, :2] for lp in _boundary_loops(verts, faces, source)]
+    _check_faces_up(verts, faces, source)
     loops.sort(key=lambda lp: -abs(_area(lp)))
     outer, inner = (lp if _area(lp) > 0 else lp[::-1] for lp in loops)
     fine = _sample_loop(outer, control_spacing / 8.0)
@@ -229,6 +248,26 @@ def track_from_mesh(mesh_or_path: trimesh.Trimesh | str | os.PathLike, *, name: 
         wl, wr = np.roll(wl[::-1], 1), np.roll(wr[::-1], 1)
     pts, w = resample_closed(controls, spacing, np.stack([wl, wr], axis=1), source=source)
     return Track(name, pts, w[:, 0], w[:, 1], description=f"recovered from {source}", source=source)
+
+
+def _check_positive(source: str, **lengths: float) -> None:
+    """Raises :class:`TrackError` unless every named length is a positive finite number."""
+    for label, v in lengths.items():
+        if not (math.isfinite(v) and v > 0):
+            raise TrackError(f"{source}: {label} must be a positive number of metres, got {v!r}")
+
+
+def _check_faces_up(verts: np.ndarray, faces: np.ndarray, source: str) -> None:
+    """Raises :class:`TrackError` unless the surface ``verts (V, 3)``, ``faces (F, 3)``
+    lies in the x-y plane: at least ``_MIN_UP_SHARE`` of its area projected on ``z = 0``."""
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = float(np.linalg.norm(cross, axis=1).sum())
+    up = float(np.abs(cross[:, 2]).sum())
+    if not up >= _MIN_UP_SHARE * area:
+        raise TrackError(f"{source}: the surface does not lie in the x-y plane (only {up / max(area, 1e-300):.1%} "
+                         f"of its area faces along z); a track mesh must be flat with z up (glTF is y-up: "
+                         f"rotate it so that z is up)")
 
 
 def _weld(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:

@@ -286,3 +286,35 @@ def test_planner_settings_validate_and_build_the_controller_config():
         PlannerSettings(samples=0)
     with pytest.raises(ValueError, match="temperature"):
         PlannerSettings(temperature=-1.0)
+
+
+# -- the live GUI ---------------------------------------------------------------------
+
+def test_live_gui_holds_planner_values_outside_its_usual_ranges(server):
+    """`dualguard view --samples 10000` (or --horizon 500, --threshold 1.5, --temperature
+    200) was refused with viser's own message: each widget now widens to hold its start."""
+    high = PlannerSettings(samples=10000, horizon=500, temperature=200.0, k_c=150.0, v_max=6.0, penalty=2e5,
+                           shield_weight=2e5, threshold=1.5)
+    low = PlannerSettings(temperature=1e-4, v_max=0.05, threshold=-1.5)
+    for settings in (high, low):
+        g = gui.build_live_gui(server, "rc_lab", settings, 1.0, 200)
+        assert g.settings() == settings
+    assert (g.samples.max, g.horizon.max, g.threshold.min) == (8192, 400, -1.5), "usual ranges, widened only as needed"
+
+
+@pytest.mark.parametrize("speed, drawn", [(0.05, 5000), (12.0, 5), (1.0, 1234)])
+def test_live_gui_shows_the_speed_and_drawn_rollouts_it_starts_with(server, speed, drawn):
+    """--speed 0.05 showed 0.1 and --draw-rollouts 5000 showed 1000 while the loop and the
+    renderer used 0.05 and 5000."""
+    g = gui.build_live_gui(server, "rc_lab", PlannerSettings(), speed, drawn)
+    assert (g.speed.value, g.max_drawn.value) == (speed, drawn)
+    assert g.speed.min <= speed <= g.speed.max and g.max_drawn.min <= drawn <= g.max_drawn.max
+
+
+def test_slider_ranges_widen_only_to_hold_their_start():
+    assert gui.speed_slider_range(1.0) == (0.1, 4.0, 0.1) and gui.drawn_slider_range(200) == (10, 1000, 10)
+    assert gui.speed_slider_range(0.05) == (0.05, 4.0, 0.01), "0.05 on the slider's steps"
+    assert gui.speed_slider_range(3.0, 0.25, 8.0, 0.25) == (0.25, 8.0, 0.25)
+    assert gui.drawn_slider_range(5) == (5, 1000, 1) and gui.drawn_slider_range(5000) == (10, 5000, 10)
+    with pytest.raises(ValueError, match="speed factor must be positive"):
+        gui.speed_slider_range(0.0)

@@ -10,7 +10,9 @@ import json
 import math
 import pathlib
 import re
+import shutil
 import socket
+import urllib.request
 
 import numpy as np
 import pytest
@@ -138,6 +140,49 @@ def test_a_track_changed_since_the_eval_is_refused(tmp_path):
         replay.load_replay(d)
 
 
+def _with_summary(src: pathlib.Path, dst: pathlib.Path, summary) -> pathlib.Path:
+    shutil.copytree(src, dst)
+    (dst / "summary.json").write_text(json.dumps(summary))
+    return dst
+
+
+@pytest.mark.parametrize("summary, what", [
+    (None, r"summary.json is not a JSON object \(got null\)"),
+    ([1, 2], r"summary.json is not a JSON object \(got \[1, 2\]\)"),
+    ({"controllers": None}, r"summary.json's controllers is not a JSON object \(got null\)"),
+    ({"controllers": {"dualguard": None}}, r"summary.json's controllers\['dualguard'\] is not a JSON object"),
+    ({"controllers": {"dualguard": 3}}, r"summary.json's controllers\['dualguard'\] is not a JSON object"),
+])
+def test_a_summary_that_is_no_json_object_is_one_clear_line(tmp_path, eval_dir, capsys, summary, what):
+    """A valid JSON summary.json that is `null`, or a controller row `null`, gave a traceback."""
+    from tools.cli import main
+
+    bad = _with_summary(eval_dir, tmp_path / "bad", summary)
+    with pytest.raises(ValueError, match=f"^{re.escape(str(bad))}: not a usable eval output: {what}"):
+        replay.load_replay(bad)
+    assert main(["view", "--replay", str(bad), "--export", str(tmp_path / "r.html")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dualguard: error: ") and err.count("\n") == 1 and "not a usable eval output" in err
+
+
+@pytest.mark.parametrize("provenance, what", [
+    (None, r"details.npz's provenance is not a JSON object \(got null\)"),
+    ({"options": ["rc_lab"]}, r"details.npz's provenance's options is not a JSON object"),
+    ({"options": {"track": "rc_lab"}, "track": "rc_lab"}, r"details.npz's provenance's track is not a JSON object"),
+    ({"options": {"track": 5}}, r"its provenance names no track"),
+    ({"options": {"track": "rc_lab"}, "track": {"fingerprint": 5}},
+     r"details.npz's provenance's track fingerprint is not a string \(got 5\)"),
+])
+def test_a_provenance_that_is_no_json_object_is_one_clear_line(tmp_path, provenance, what):
+    d = make_eval_dir(tmp_path / "prov", episodes=1)
+    with np.load(d / "details.npz") as z:
+        details = dict(z)
+    details["provenance"] = np.array(json.dumps(provenance))
+    np.savez(d / "details.npz", **details)
+    with pytest.raises(ValueError, match=f"not a usable eval output: {what}"):
+        replay.load_replay(d)
+
+
 # -- the HTML export ------------------------------------------------------------------
 
 def _payload(page: str) -> dict:
@@ -241,3 +286,59 @@ def test_a_stale_or_missing_brt_file_is_refused(tmp_path):
     assert "dualguard brt rc_lab" in str(err.value), "says how to rebuild"
     with pytest.raises(FileNotFoundError, match="no value file here; build it with: dualguard brt rc_lab"):
         load_live_setup("rc_lab", brt=tmp_path / "missing.npz")
+
+
+def _started_replay(monkeypatch, **options):
+    """Runs `dualguard view --replay` with ``options`` (stopped at once); the viewer it started."""
+    from tools import view_tool
+
+    started = []
+    start = replay.ReplayViewer.start
+    monkeypatch.setattr(replay.ReplayViewer, "start", lambda self: started.append(self) or start(self))
+    monkeypatch.setattr(view_tool, "_serve", lambda stop: stop() or 0)
+    assert _run(port=0, **options) == 0
+    return started[0]
+
+
+def test_replay_starts_at_the_speed_and_fps_given(eval_dir, monkeypatch):
+    """--speed and --max-fps were dropped with --replay (1x, 30 fps)."""
+    viewer = _started_replay(monkeypatch, replay=eval_dir, speed=12.0, max_fps=10.0)
+    assert (viewer.speed, viewer.fps, viewer._speed.value) == (12.0, 10.0, 12.0)
+    assert viewer._speed.min <= 12.0 <= viewer._speed.max
+    viewer = _started_replay(monkeypatch, replay=eval_dir)
+    assert (viewer.speed, viewer.fps, viewer._speed.value) == (1.0, 30.0, 1.0)
+
+
+def test_player_options_are_checked_and_refused_with_export(eval_dir, tmp_path):
+    from tools.common import CommandError
+
+    out = tmp_path / "r.html"
+    with pytest.raises(CommandError, match=r"^--export takes no --speed or --max-fps \(for the replay player only"):
+        _run(replay=eval_dir, export=out, speed=4.0, max_fps=10.0)
+    with pytest.raises(CommandError, match=r"^--export takes no --max-fps \("):
+        _run(replay=eval_dir, export=out, max_fps=10.0)
+    assert not out.exists()
+    for option, value in (("speed", 0.0), ("max_fps", float("nan"))):
+        with pytest.raises(CommandError, match=f"--{option.replace('_', '-')} must be positive"):
+            _run(replay=eval_dir, port=0, **{option: value})
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+def test_the_printed_url_opens_for_an_ipv6_host(eval_dir):
+    """With --host ::1 the viewer printed http://::1:PORT, which does not open."""
+    viewer = replay.ReplayViewer(replay.load_replay(eval_dir), host="::1", port=0, verbose=False).start()
+    try:
+        assert viewer.url.startswith("http://[::1]:")
+        with urllib.request.urlopen(viewer.url, timeout=10) as page:
+            assert page.status == 200
+    finally:
+        viewer.stop()

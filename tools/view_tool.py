@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 import time
 
 from tools.common import CommandError, parse_threshold
+
+# Settings' field names as their errors name them, and the options that set them.
+OPTION_NAMES = {"samples": "--samples", "horizon": "--horizon", "temperature": "--temperature", "k_c": "--k-c",
+                "threshold": "--threshold", "max_drawn": "--draw-rollouts", "max_fps": "--max-fps",
+                "laps": "--laps"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +46,7 @@ class ViewCommand:
     brt: pathlib.Path | None = None
     """Value file to use instead of the cache; refused if it was built for other settings."""
     speed: float = 1.0
-    """Simulated seconds per wall second at start (the GUI changes it)."""
+    """Simulated seconds per wall second at start, live and with --replay (not --export); the GUI changes it."""
     laps: int = 10
     """The live episode ends after this many laps."""
     seed: int = 0
@@ -48,7 +54,7 @@ class ViewCommand:
     draw_rollouts: int = 200
     """Rollouts drawn per frame (the planner always uses all K)."""
     max_fps: float = 30.0
-    """Scene updates per second at most."""
+    """Scene updates per second at most, live and with --replay (not --export)."""
     replay: pathlib.Path | None = None
     """Play this `dualguard eval` output directory instead of the live loop."""
     export: pathlib.Path | None = None
@@ -70,31 +76,31 @@ class ViewCommand:
     def _replay(self) -> int:
         from sim.viewer import export, replay, server
 
+        if self.export is not None:
+            self._refuse_player_options()
+        self._check_rates()
         rep = replay.load_replay(self.replay)
         if self.export is not None:
             path = export.export_html(rep, self.export)
             print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB; opens without a server)")
             return 0
         server.check_port(self.host, self.port)
-        viewer = replay.ReplayViewer(rep, self.host, self.port).start()
+        viewer = replay.ReplayViewer(rep, self.host, self.port, fps=self.max_fps, speed=self.speed).start()
         print(f"replay of {self.replay} at {viewer.url} (Ctrl-C to stop)")
         return _serve(viewer.stop)
 
     def _live(self) -> int:
         from dualguard.track import load_track
-        from sim.randomize import check_seed
-        from sim.viewer import app, render, server, steps
+        from sim.viewer import app, server
 
         threshold = parse_threshold(self.threshold)
-        check_seed(self.seed, "--seed")
+        settings, draw = self._live_settings(threshold)
         load_track(self.track)
         server.check_port(self.host, self.port)
-        draw = render.DrawSettings(max_drawn=self.draw_rollouts, max_fps=self.max_fps)
         log = lambda m: print(m, file=sys.stderr)
         setup = app.load_live_setup(self.track, self.brt, log=log)
-        settings = steps.PlannerSettings(
-            controller=self.controller, samples=self.samples, horizon=self.horizon, temperature=self.temperature,
-            k_c=self.k_c, v_max=setup.task.v_max, penalty=setup.base_config.penalty,
+        settings = dataclasses.replace(
+            settings, v_max=setup.task.v_max, penalty=setup.base_config.penalty,
             shield_weight=setup.base_config.shield_weight,
             threshold=app.auto_threshold(setup) if threshold is None else threshold)
         options = app.LiveOptions(settings=settings, host=self.host, port=self.port, seed=self.seed,
@@ -110,6 +116,55 @@ class ViewCommand:
             return 0
         print(f"live view of {self.track} at {viewer.url} (Ctrl-C to stop)")
         return _serve(viewer.stop)
+
+    def _live_settings(self, threshold: float | None):
+        """``(PlannerSettings, DrawSettings)`` from the options, every option checked before
+        any BRT work. An 'auto' threshold (None) stands in as 0 until the BRT gives it, and
+        v_max and the penalty weights keep their defaults until the setup gives them."""
+        from sim import env as env_lib
+        from sim.randomize import check_seed
+        from sim.viewer import render, steps
+
+        check_seed(self.seed, "--seed")
+        self._check_rates()
+        seconds = self.measure_seconds
+        if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+            raise CommandError(f"--measure-seconds must be positive, got {seconds!r}")
+        try:
+            env_lib.EnvConfig(laps=self.laps)
+            settings = steps.PlannerSettings(
+                controller=self.controller, samples=self.samples, horizon=self.horizon,
+                temperature=self.temperature, k_c=self.k_c, threshold=0.0 if threshold is None else threshold)
+            draw = render.DrawSettings(max_drawn=self.draw_rollouts, max_fps=self.max_fps)
+        except ValueError as err:
+            raise _named(err) from None
+        return settings, draw
+
+    def _check_rates(self) -> None:
+        """--speed and --max-fps, as live and replay viewers take them."""
+        for option, value in (("--speed", self.speed), ("--max-fps", self.max_fps)):
+            if not (math.isfinite(value) and value > 0):
+                raise CommandError(f"{option} must be positive, got {value!r}")
+
+    def _refuse_player_options(self) -> None:
+        """--speed and --max-fps set the replay player, which --export does not start."""
+        given = [option for option, field in (("--speed", "speed"), ("--max-fps", "max_fps"))
+                 if getattr(self, field) != _DEFAULTS[field]]
+        if given:
+            raise CommandError(f"--export takes no {' or '.join(given)} (for the replay player only; "
+                               f"the exported page has its own speed control)")
+
+
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ViewCommand)}
+
+
+def _named(err: ValueError) -> CommandError:
+    """``err`` (one line) with the settings field it starts with replaced by its option."""
+    text = str(err)
+    for field, option in OPTION_NAMES.items():
+        if text.startswith(field + " "):
+            return CommandError(option + text[len(field):])
+    return CommandError(text)
 
 
 def _serve(stop) -> int:

@@ -183,6 +183,35 @@ def label_to_name(label: str) -> str:
     raise ValueError(f"unknown controller label {label!r}")
 
 
+def widened(lo: float, hi: float, value: float) -> tuple[float, float]:
+    """``(lo, hi)`` stretched to hold ``value``: a widget shows every value the command line accepts."""
+    return min(lo, value), max(hi, value)
+
+
+def _number(gui, label: str, value, lo, hi, step) -> viser.GuiNumberHandle:
+    """A number input over ``[lo, hi]``, widened to hold its starting ``value``."""
+    lo, hi = widened(lo, hi, value)
+    return gui.add_number(label, value, min=lo, max=hi, step=step)
+
+
+def speed_slider_range(speed: float, lo: float = 0.1, hi: float = 4.0,
+                       step: float = 0.1) -> tuple[float, float, float]:
+    """``(min, max, step)`` of a speed slider: ``lo..hi`` in ``step``, widened to hold
+    ``speed``; below ``lo`` the step is its leading decimal (0.05 -> 0.01), so it is reachable."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"speed factor must be positive, got {speed!r}")
+    if speed < lo:
+        step = 10.0 ** math.floor(math.log10(speed))
+    return (*widened(lo, hi, speed), step)
+
+
+def drawn_slider_range(max_drawn: int) -> tuple[int, int, int]:
+    """``(min, max, step)`` of the drawn-rollouts slider: 10..1000 in steps of 10, widened to
+    hold ``max_drawn`` (steps of 1 where it is no multiple of 10)."""
+    lo, hi = widened(10, 1000, max_drawn)
+    return lo, hi, 10 if max_drawn % 10 == 0 else 1
+
+
 def build_live_gui(server: viser.ViserServer, track_name: str, settings: PlannerSettings, speed: float,
                    max_drawn: int) -> LiveGui:
     """The live viewer's panel: run controls, read-outs, planner, layers, legend."""
@@ -197,24 +226,24 @@ def build_live_gui(server: viser.ViserServer, track_name: str, settings: Planner
         step = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT, disabled=True,
                               hint="While paused: one control step (20 ms).")
         reset = gui.add_button("Reset", icon=viser.Icon.REFRESH, color="red", hint="A new episode on the start line.")
-        speed_slider = gui.add_slider("Speed ×", 0.1, max(4.0, float(speed)), 0.1, float(max(speed, 0.1)),
+        speed_slider = gui.add_slider("Speed ×", *speed_slider_range(float(speed)), float(speed),
                                       hint="Simulated seconds per wall second (flat out if the CPU cannot keep up).")
     with gui.add_folder("Read-outs"):
         readouts = gui.add_html(readouts_html(None, Rates(0, 0, math.nan, math.nan, 0, 0), False, None, 1))
     with gui.add_folder("Planner", expand_by_default=False):
-        samples = gui.add_number("K (samples)", settings.samples, min=1, max=8192, step=1)
-        horizon = gui.add_number("H (steps)", settings.horizon, min=1, max=400, step=1)
-        temperature = gui.add_number("λ (temperature)", settings.temperature, min=1e-3, max=100.0, step=0.01)
-        k_c = gui.add_number("k_c (centre line)", settings.k_c, min=0.0, max=100.0, step=0.1)
-        v_max = gui.add_number("v_max (target m/s)", settings.v_max, min=0.1, max=5.0, step=0.05)
-        penalty = gui.add_number("Penalty (obs/brt)", settings.penalty, min=1.0, max=1e5, step=10.0)
-        shield_weight = gui.add_number("Shield weight", settings.shield_weight, min=1.0, max=1e5, step=10.0)
-        threshold = gui.add_number("Filter threshold", settings.threshold, min=-1.0, max=1.0, step=0.005)
+        samples = _number(gui, "K (samples)", settings.samples, 1, 8192, 1)
+        horizon = _number(gui, "H (steps)", settings.horizon, 1, 400, 1)
+        temperature = _number(gui, "λ (temperature)", settings.temperature, 1e-3, 100.0, 0.01)
+        k_c = _number(gui, "k_c (centre line)", settings.k_c, 0.0, 100.0, 0.1)
+        v_max = _number(gui, "v_max (target m/s)", settings.v_max, 0.1, 5.0, 0.05)
+        penalty = _number(gui, "Penalty (obs/brt)", settings.penalty, 1.0, 1e5, 10.0)
+        shield_weight = _number(gui, "Shield weight", settings.shield_weight, 1.0, 1e5, 10.0)
+        threshold = _number(gui, "Filter threshold", settings.threshold, -1.0, 1.0, 0.005)
         apply = gui.add_button("Apply (re-jit)", icon=viser.Icon.BOLT, disabled=True,
                                hint="Compiles the planner for these settings off the render path.")
     with gui.add_folder("Layers", expand_by_default=False):
         layers = {name: gui.add_checkbox(LAYER_LABELS[name], DEFAULT_LAYERS[name]) for name in LAYERS}
-        drawn = gui.add_slider("Drawn rollouts", 10, 1000, 10, int(np.clip(max_drawn, 10, 1000)),
+        drawn = gui.add_slider("Drawn rollouts", *drawn_slider_range(int(max_drawn)), int(max_drawn),
                                hint="Rollouts drawn per frame; the planner always uses all K.")
         camera = gui.add_dropdown("Camera", CAMERA_MODES, initial_value="orbit")
     with gui.add_folder("Legend"):

@@ -152,6 +152,11 @@ class LiveLoop:
     def paused(self) -> bool:
         return self._paused
 
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second (see :meth:`set_speed`)."""
+        return self._speed
+
     def compile_status(self) -> tuple[PlannerSettings | None, str | None]:
         """``(settings being compiled or None, last compile error or None)``."""
         with self._cond:

@@ -102,13 +102,35 @@ def _fail(directory: pathlib.Path, what: str) -> ValueError:
     return ValueError(f"{directory}: not a usable eval output: {what} (write one with: dualguard eval --out {directory})")
 
 
+def _object(directory: pathlib.Path, value, what: str) -> dict:
+    """``value`` if it is a JSON object, else the one-line error naming ``what``."""
+    if not isinstance(value, dict):
+        raise _fail(directory, f"{what} is not a JSON object (got {json.dumps(value)[:40]})")
+    return value
+
+
+def _member(directory: pathlib.Path, obj: dict, key: str, what: str) -> dict:
+    """``obj[key]`` checked to be an object (``{}`` where absent)."""
+    return _object(directory, obj.get(key, {}), f"{what}'s {key}")
+
+
+def _summary_rows(directory: pathlib.Path, summary) -> dict:
+    """The per-controller rows of ``summary.json``, the file, its rows and each row checked
+    to be objects."""
+    rows = _member(directory, _object(directory, summary, "summary.json"), "controllers", "summary.json")
+    for name, row in rows.items():
+        _object(directory, row, f"summary.json's controllers[{name!r}]")
+    return dict(rows)
+
+
 def load_replay(directory) -> Replay:
     """Reads and validates an eval output directory.
 
     Raises:
         FileNotFoundError: no such directory, or ``summary.json`` / ``details.npz`` missing.
-        ValueError: unreadable files, missing arrays, inconsistent shapes, unknown
-            track, or a track whose geometry changed since the eval.
+        ValueError: unreadable files, a ``summary.json``, row or provenance that is no
+            JSON object, missing arrays, inconsistent shapes, unknown track, or a track
+            whose geometry changed since the eval.
     """
     directory = pathlib.Path(directory)
     if not directory.is_dir():
@@ -124,6 +146,7 @@ def load_replay(directory) -> Replay:
             d = {k: z[k] for k in REQUIRED_ARRAYS if k in files}
     except (OSError, json.JSONDecodeError, EOFError, ValueError) as err:
         raise _fail(directory, f"cannot read it ({err})") from None
+    rows = _summary_rows(directory, summary)
     absent = [k for k in REQUIRED_ARRAYS if k not in d]
     if absent:
         raise _fail(directory, f"details.npz lacks {', '.join(absent)}")
@@ -131,6 +154,7 @@ def load_replay(directory) -> Replay:
         provenance = json.loads(str(d["provenance"]))
     except json.JSONDecodeError as err:
         raise _fail(directory, f"its provenance is not JSON ({err})") from None
+    provenance = _object(directory, provenance, "details.npz's provenance")
     names = tuple(str(n) for n in d["controllers"])
     states = np.asarray(d["states"], np.float64)
     if states.ndim != 4 or states.shape[-1] != 4 or states.shape[0] != len(names) or states.shape[2] < 1:
@@ -152,14 +176,16 @@ def load_replay(directory) -> Replay:
     dt = float(d["dt"])
     if not (math.isfinite(dt) and dt > 0):
         raise _fail(directory, f"dt must be positive, got {dt!r}")
-    track_name = (provenance.get("options") or {}).get("track")
-    if not track_name:
+    track_name = _member(directory, provenance, "options", "details.npz's provenance").get("track")
+    if not isinstance(track_name, str) or not track_name:
         raise _fail(directory, "its provenance names no track (options.track)")
     try:
         track = load_track(track_name)
     except (ValueError, OSError) as err:
         raise _fail(directory, f"cannot load the track it was run on ({err})") from None
-    recorded = (provenance.get("track") or {}).get("fingerprint")
+    recorded = _member(directory, provenance, "track", "details.npz's provenance").get("fingerprint")
+    if recorded is not None and not isinstance(recorded, str):
+        raise _fail(directory, f"details.npz's provenance's track fingerprint is not a string (got {recorded!r})")
     if recorded and recorded != track.fingerprint():
         raise ValueError(f"{directory}: track {track_name!r} changed since the eval (fingerprint "
                          f"{track.fingerprint()[:16]} now, {recorded[:16]} then); re-run dualguard eval")
@@ -168,7 +194,7 @@ def load_replay(directory) -> Replay:
                   np.asarray(d["filtered"], bool), np.asarray(d["values"], np.float64), lengths,
                   tuple(tuple(events.REASONS[int(k)] for k in row) for row in codes),
                   np.asarray(d["event_xy"], np.float64), np.asarray(d["event_time"], np.float64),
-                  np.asarray(d["lap_times"], np.float64), dict(summary.get("controllers") or {}), provenance)
+                  np.asarray(d["lap_times"], np.float64), rows, provenance)
 
 
 def label(name: str) -> str:
@@ -183,15 +209,20 @@ class ReplayViewer:
     """
 
     def __init__(self, replay: Replay, host: str = "127.0.0.1", port: int = 8080, verbose: bool = True,
-                 fps: float = 30.0):
+                 fps: float = 30.0, speed: float = 1.0):
+        """``fps``: scene updates per second at most; ``speed``: replay seconds per wall
+        second at start (the GUI's slider changes it)."""
+        for name, value in (("fps", fps), ("speed", speed)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value!r}")
         self.replay = replay
-        self.host, self.port, self.verbose, self.fps = host, port, verbose, fps
+        self.host, self.port, self.verbose, self.fps = host, port, verbose, float(fps)
         self.server = None
         self.time = 0.0
         self.episode = 0
         self.shown: tuple[int, ...] = tuple(range(len(replay.names)))
         self.playing = True
-        self.speed = 1.0
+        self.speed = float(speed)
         self.frames = 0
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -264,7 +295,8 @@ class ReplayViewer:
                                              initial_value="episode 0", disabled=r.episodes == 1)
             self._controller = gui.add_dropdown("Controller", [ALL] + [label(n) for n in r.names], initial_value=ALL)
             self._play = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
-            self._speed = gui.add_slider("Speed ×", 0.25, 8.0, 0.25, 1.0)
+            self._speed = gui.add_slider("Speed ×", *gui_lib.speed_slider_range(self.speed, 0.25, 8.0, 0.25),
+                                         self.speed)
             self._time = gui.add_slider("Time (s)", 0.0, max(r.duration(0), r.dt), r.dt, 0.0)
             self._loop = gui.add_checkbox("Loop", True)
         with gui.add_folder("Read-outs"):

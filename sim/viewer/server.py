@@ -63,6 +63,11 @@ def stop_server(server: viser.ViserServer) -> None:
 
 
 def url(server: viser.ViserServer) -> str:
+    """The address to open: a wildcard host shows as loopback (``0.0.0.0`` as 127.0.0.1,
+    ``::`` as ``[::1]``), an IPv6 literal in brackets with its zone's ``%`` escaped
+    (RFC 3986, RFC 6874)."""
     host = server.get_host()
-    shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
+    shown = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(host, host)
+    if ":" in shown:
+        shown = "[" + shown.replace("%", "%25") + "]"
     return f"http://{shown}:{server.get_port()}"

@@ -52,9 +52,10 @@ def coerce_number_fields(obj, scalars: tuple[str, ...], vectors: dict[str, int] 
     setting); anything else raises a ValueError naming the field."""
     for name in scalars:
         value = getattr(obj, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        number = None if isinstance(value, (str, bytes)) else np.asarray(value)
+        if number is None or number.ndim != 0 or number.dtype.kind not in "iuf":
             raise ValueError(f"{name} must be a number, got {value!r}")
-        object.__setattr__(obj, name, float(value))
+        object.__setattr__(obj, name, float(number))
     for name, n in (vectors or {}).items():
         value = getattr(obj, name)
         try:

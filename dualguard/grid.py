@@ -106,6 +106,12 @@ class GridSpec:
                    tuple(int(v) for v in d["shape"]), tuple(bool(v) for v in d["periodic"]))
 
 
+# How far (in cells) past an end node of an ordinary axis a query still counts as inside:
+# float32 rounding of ``(x - lo) / spacing`` puts up to a few 1e-6 cells of error on a query
+# exactly on the last node, and 1e-4 of a 5 cm cell is 5 micrometres.
+EDGE_TOLERANCE = 1e-4
+
+
 def _static(**kw):
     return dataclasses.field(metadata=dict(static=True), **kw)
 
@@ -170,17 +176,24 @@ class GridField:
 
     @classmethod
     def from_channels(cls, spec: GridSpec, values: np.ndarray, outside: Sequence[float]) -> "GridField":
-        """Builds a field from ``values (*spec.shape, C)`` (float), validating shape and finiteness."""
+        """Builds a field from ``values (*spec.shape, C)`` (float), validating shape and
+        finiteness as stored: in float32, so 1e39 (inf there) is refused too."""
         values = np.asarray(values)
         if values.ndim != spec.ndim + 1 or tuple(values.shape[:-1]) != spec.shape:
             raise ValueError(f"field values have shape {values.shape}, expected {spec.shape} + (channels,)")
-        if not np.all(np.isfinite(values)):
-            bad = np.argwhere(~np.isfinite(values))[0]
-            raise ValueError(f"field values contain NaN/inf, first at index {tuple(int(i) for i in bad)}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            stored = values.astype(np.float32)
+        if not np.all(np.isfinite(stored)):
+            bad = np.argwhere(~np.isfinite(stored))[0]
+            raise ValueError(f"field values contain NaN/inf (or exceed float32's range, "
+                             f"{np.finfo(np.float32).max:.3g}), first at index {tuple(int(i) for i in bad)}")
         channels = values.shape[-1]
         outside = tuple(float(v) for v in outside)
         if len(outside) != channels:
             raise ValueError(f"outside needs {channels} values, got {len(outside)}")
+        with np.errstate(over="ignore"):
+            if not np.all(np.isfinite(np.asarray(outside, np.float32))):
+                raise ValueError(f"outside values must be finite in float32, got {outside}")
         pad = [(0, 1) if p else (0, 0) for p in spec.periodic] + [(0, 0)]
         padded = np.pad(values, pad, mode="wrap")
         table = jnp.asarray(padded.reshape(-1), dtype=jnp.float32)
@@ -255,7 +268,8 @@ class GridField:
                 pos = pos - n * jnp.floor(pos * (1.0 / n))
                 i0 = jnp.clip(jnp.floor(pos), 0, n - 1)
             else:
-                ok = (pos >= 0.0) & (pos <= n - 1.0)
+                # A query on an end node can round a hair past it in float32: still inside.
+                ok = (pos >= -EDGE_TOLERANCE) & (pos <= n - 1.0 + EDGE_TOLERANCE)
                 i0 = jnp.clip(jnp.floor(pos), 0, n - 2)
             inside = ok if inside is None else inside & ok
             frac.append(jnp.clip(pos - i0, 0.0, 1.0))

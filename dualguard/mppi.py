@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard.dynamics import DubinsCar, KinematicBicycle
+from dualguard.dynamics import DubinsCar, KinematicBicycle, coerce_number_fields
 from dualguard.filters import least_restrictive, shield_repair
 from dualguard.grid import ValueGrid
 
@@ -105,9 +105,15 @@ class MPPIConfig:
                     object.__setattr__(self, name, tuple(float(v) for v in value))
                 except (TypeError, ValueError):
                     raise ValueError(f"{name} must be {nu} numbers, got {value!r}") from None
-        if not isinstance(self.samples, int) or self.samples < 1:
+        coerce_number_fields(self, ("dt", "temperature", "filter_threshold", "penalty", "shield_gamma",
+                                    "shield_weight", "repair_rate"))
+        for name in ("samples", "horizon", "repair_steps", "block"):
+            value = getattr(self, name)
+            if isinstance(value, np.integer) and not isinstance(value, bool):
+                object.__setattr__(self, name, int(value))
+        if not isinstance(self.samples, int) or isinstance(self.samples, bool) or self.samples < 1:
             raise ValueError(f"samples must be a positive integer, got {self.samples!r}")
-        if not isinstance(self.horizon, int) or self.horizon < 1:
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
         for name in ("dt", "temperature", "penalty", "shield_weight", "repair_rate"):
             v = getattr(self, name)
@@ -123,9 +129,10 @@ class MPPIConfig:
             raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
         if not 0 < self.shield_gamma <= 1:
             raise ValueError(f"shield_gamma must be in (0, 1], got {self.shield_gamma!r}")
-        if not isinstance(self.repair_steps, int) or self.repair_steps < 0:
+        if not isinstance(self.repair_steps, int) or isinstance(self.repair_steps, bool) or self.repair_steps < 0:
             raise ValueError(f"repair_steps must be an integer >= 0, got {self.repair_steps!r}")
-        if self.block is not None and (not isinstance(self.block, int) or self.block < 1 or self.block & (self.block - 1)):
+        if self.block is not None and (not isinstance(self.block, int) or isinstance(self.block, bool) or self.block < 1
+                                       or self.block & (self.block - 1)):
             raise ValueError(f"block must be a power of two (or None for the default), got {self.block!r}")
         if self.initial_control is not None:
             lo, hi = self.model.control_bounds()
@@ -498,7 +505,9 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     state_ok = jnp.all(jnp.isfinite(x))
     out = rollout(config, x, state.nominal, noise, guard, task, switches)
     weights, finite = softmax_weights(out.costs, config.temperature)
-    averaged = jnp.einsum("k,khu->hu", weights, out.controls)
+    # A sample of weight 0 (a non-finite cost) may hold NaN controls, and 0 * NaN is NaN.
+    weighted = jnp.where(weights[:, None, None] > 0, out.controls, 0.0)
+    averaged = jnp.einsum("k,khu->hu", weights, weighted)
     nominal = jnp.clip(jnp.where(finite > 0, averaged, state.nominal), lo, hi)
     u = nominal[0]
     changed = jnp.zeros((), bool)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dualguard import mppi, reach
-from dualguard.dynamics import DubinsCar
+from dualguard.dynamics import DubinsCar, coerce_number_fields
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.reach import SolverConfig
 from dualguard.tasks import NavigationTask
@@ -51,6 +51,10 @@ class NavWorld:
             raise ValueError(f"{self.source}: obstacles must be a non-empty list of (x, y, r), got shape {obs.shape}")
         if not np.all(np.isfinite(obs)) or np.any(obs[:, 2] <= 0):
             raise ValueError(f"{self.source}: obstacles must be finite with positive radii")
+        try:
+            coerce_number_fields(self, ("half_size",))
+        except ValueError as err:
+            raise ValueError(f"{self.source}: {err}") from None
         if not (math.isfinite(self.half_size) and self.half_size > 0):
             raise ValueError(f"{self.source}: half_size must be finite and positive, got {self.half_size!r}")
         object.__setattr__(self, "obstacles", obs)

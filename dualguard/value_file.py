@@ -26,8 +26,8 @@ FORMAT_VERSION = 1
 
 
 # What reading a damaged or foreign .npz can raise (a truncated zip, a bad CRC, a broken
-# deflate stream, a member that is not an array).
-_READ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+# deflate stream, a member that is not an array, a member of the wrong JSON type).
+_READ_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
 class StaleValueFileError(ValueError):

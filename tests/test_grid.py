@@ -111,6 +111,7 @@ def test_two_dimensional_field_with_channels():
     [
         (lambda s: ValueGrid.from_values(s, np.zeros((3, 3, 3))), "shape"),
         (lambda s: ValueGrid.from_values(s, np.full(s.shape, np.nan)), "NaN"),
+        (lambda s: ValueGrid.from_values(s, np.full(s.shape, 1e39)), "exceed float32's range"),
         (lambda s: ValueGrid.from_values(s, np.zeros(s.shape), outside_value=0.5), "negative"),
         (lambda s: GridSpec((0.0,), (0.0,), (4,), (False,)), "spacing"),
         (lambda s: GridSpec((0.0, 0.0), (1.0,), (4, 4), (False, False)), "disagree"),
@@ -131,3 +132,14 @@ def test_query_dimension_mismatch(grid):
     for wrong in (jnp.zeros(2), jnp.zeros((5, 4))):
         with pytest.raises(ValueError, match=f"last axis {wrong.shape[-1]}, grid has 3 dims"):
             vg.value(wrong)
+
+
+def test_a_query_on_the_last_node_is_inside():
+    """``(x - lo) / spacing`` rounds a hair past ``n - 1`` in float32 on many grids; the
+    end nodes are inside ([lo, hi] inclusive), not the unsafe outside value."""
+    spec = GridSpec.from_bounds((-4.56, -4.56, -np.pi), (9.38, 9.38, np.pi), (220, 220, 8), (False, False, True))
+    vg = ValueGrid.from_values(spec, np.ones(spec.shape))
+    hi, lo = spec.hi[0], spec.lo[0]
+    corners = jnp.array([[hi, lo, 0.0], [lo, hi, 0.0], [hi, hi, 1.0], [lo, lo, -1.0]])
+    np.testing.assert_array_equal(np.asarray(vg.value(corners)), 1.0)
+    assert float(vg.value(jnp.array([hi + 1e-3, lo, 0.0]))) < 0  # a millimetre past it is outside

@@ -275,3 +275,25 @@ def test_without_recording_the_plan_is_the_same(problem, backend):
     np.testing.assert_allclose(np.asarray(u), np.asarray(u_rec), atol=1e-6)
     assert float(info.filter_fraction) == pytest.approx(float(np.mean(np.asarray(info_rec.filter_mask))))
     assert float(info.filter_fraction) > 0
+
+
+def test_a_sample_of_weight_zero_leaves_no_nan_in_the_plan(problem):
+    base, guard, task, x0 = problem
+    cfg = controller_config("obs_penalty", base)
+    noise = mppi.sample_noise(cfg, jax.random.PRNGKey(1)).at[5, 3, 0].set(jnp.nan)
+    _, u, info = mppi.plan_with_noise(cfg, mppi.init(cfg, jax.random.PRNGKey(0)), x0, guard, task, noise)
+    assert int(info.finite_samples) == cfg.samples - 1 and float(info.weights[5]) == 0.0
+    assert np.all(np.isfinite(np.asarray(info.nominal))) and np.all(np.isfinite(np.asarray(u)))
+
+
+def test_config_numbers_of_any_numeric_type_are_stored_as_python_numbers(problem):
+    base = problem[0]
+    cfg = base.with_(filter_threshold=np.array(0.1), dt=jnp.float32(0.05), samples=np.int64(48), horizon=np.int32(12))
+    assert cfg == base.with_(filter_threshold=0.1, dt=float(np.float32(0.05)), samples=48, horizon=12)
+    assert type(cfg.samples) is int and type(cfg.filter_threshold) is float
+    hash(cfg)
+    for bad, message in ((dict(samples=True), "samples must be a positive integer"),
+                         (dict(temperature="hot"), "temperature must be a number"),
+                         (dict(penalty=np.ones(2)), "penalty must be a number")):
+        with pytest.raises(ValueError, match=message):
+            base.with_(**bad)

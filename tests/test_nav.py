@@ -186,3 +186,16 @@ def test_nav_value_file_must_cover_the_arena(cache, capsys):
     assert f"{path}: value grid covers x [0, 1], y [0, 1], but the arena is x, y in [-5, 5]" in err
     world = nav.NavWorld.random(0, 3)
     nav.check_grid_covers(world, nav.grid_spec(world, (11, 11, 8)), path)  # the BRT grid itself covers it
+
+
+def test_an_arena_size_given_as_an_int_is_the_same_arena():
+    from dualguard import nav
+    from dualguard.reach import SolverConfig
+    from dualguard.value_file import fingerprint
+
+    obstacles = np.array([[1.0, 0.0, 0.5]])
+    prints = {fingerprint(nav.brt_recipe(w, nav.default_model(), nav.grid_spec(w, (11, 11, 8)), SolverConfig()))
+              for w in (nav.NavWorld(obstacles, 5), nav.NavWorld(obstacles, 5.0))}
+    assert len(prints) == 1
+    with pytest.raises(ValueError, match="half_size must be a number, got True"):
+        nav.NavWorld(obstacles, True)

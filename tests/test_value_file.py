@@ -1,5 +1,6 @@
 """Value files: round trip, fingerprints, stale and corrupted files, external grids, the cache."""
 
+import json
 import math
 
 import numpy as np
@@ -152,3 +153,15 @@ def test_external_grid(tmp_path):
     np.savez(path, values=values, x=x, y=y)
     with pytest.raises(ValueError, match="missing"):
         load_external_grid(path)
+
+
+@pytest.mark.parametrize("member, payload", [("spec", json.dumps([1, 2])), ("format_version", [1, 1])])
+def test_a_member_of_the_wrong_type_is_an_unreadable_file(tmp_path, member, payload):
+    path = tmp_path / "v.npz"
+    save_value_file(path, _grid(), RECIPE)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **dict(arrays, **{member: np.array(payload)}))
+    with pytest.raises(ValueError, match=f"{bad}: not a readable dualguard value file"):
+        load_value_file(bad)

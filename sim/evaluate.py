@@ -75,7 +75,7 @@ class EvalConfig:
         repeated = sorted({name for name in self.controllers if self.controllers.count(name) > 1})
         if repeated:
             raise ValueError(f"controller named twice: {', '.join(repeated)}")
-        randomize.check_seed(self.seed)
+        object.__setattr__(self, "seed", randomize.check_seed(self.seed))
         self.env_config()  # checks laps, time_limit and obs_noise before any BRT is loaded
         for name in ("episodes", "laps", "samples", "horizon", "timing_repeats"):
             v = getattr(self, name)
@@ -171,9 +171,10 @@ def _details(names, n, final, records, env) -> dict:
     }
 
 
-def _measured_steps(active: np.ndarray, reason: np.ndarray) -> np.ndarray:
-    """``active (..., T)`` less the step on which an unstable episode diverged (its state
-    is NaN or absurd, and would turn the speed, mismatch and value statistics into NaN)."""
+def _settled_steps(active: np.ndarray, reason: np.ndarray) -> np.ndarray:
+    """``active (..., T)`` less the step on which an unstable episode diverged: the state
+    that step arrived at (NaN or absurd) would turn the speed and mismatch statistics into
+    NaN. The value, cost and filter flags of that step are of the state it left, and stay."""
     steps = active.shape[-1]
     last = steps - 1 - np.argmax(active[..., ::-1], axis=-1)
     diverged = (reason == events.UNSTABLE) & active.any(-1)
@@ -189,14 +190,14 @@ def summarize(names, details, timing, disturbance_max, dt) -> dict:
     ref = names.index("dualguard") if "dualguard" in names else 0
     comparable = np.all(completed, axis=0)
     out = {}
-    measured = _measured_steps(active, reason)
+    settled = _settled_steps(active, reason)
     for i, name in enumerate(names):
-        act = measured[i]
+        act, arrived = active[i], settled[i]
         ratios = run_cost[i, comparable] / run_cost[ref, comparable]
         rel = float(np.mean(ratios)) if ratios.size else float("nan")
         rel_se = float(np.std(ratios, ddof=1) / math.sqrt(ratios.size)) if ratios.size > 1 else float("nan")
         lap_times = details["lap_times"][i]
-        mismatch = np.abs(details["mismatch"][i][act]) if act.any() else np.zeros((1, 3))
+        mismatch = np.abs(details["mismatch"][i][arrived]) if arrived.any() else np.zeros((1, 3))
         failures = [
             {"episode": int(e), "reason": events.REASONS[int(reason[i, e])], "time_s": float(details["event_time"][i, e]),
              "x": float(details["event_xy"][i, e, 0]), "y": float(details["event_xy"][i, e, 1])}
@@ -209,7 +210,7 @@ def summarize(names, details, timing, disturbance_max, dt) -> dict:
             "rel_cost_se": rel_se,
             "comp_time_ms": timing[name]["median_ms"],
             "comp_time_p90_ms": timing[name]["p90_ms"],
-            "speed_mps": float(details["states"][i][..., 3][act].mean()) if act.any() else float("nan"),
+            "speed_mps": float(details["states"][i][..., 3][arrived].mean()) if arrived.any() else float("nan"),
             "lap_time_s": float(np.nanmean(lap_times)) if np.isfinite(lap_times).any() else float("nan"),
             "laps": float(details["laps"][i].mean()),
             "interventions": float(details["filtered"][i][act].mean()) if act.any() else 0.0,

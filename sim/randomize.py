@@ -13,6 +13,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sim.plant import PlantParams
 
@@ -21,10 +22,11 @@ SEED_LIMIT = 2 ** 32  # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would 
 
 
 def check_seed(seed, name: str = "seed") -> int:
-    """``seed`` as an int in ``[0, 2**32)``, else a ValueError naming ``name``."""
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < SEED_LIMIT:
+    """``seed`` (a Python or NumPy integer) as an int in ``[0, 2**32)``, else a ValueError
+    naming ``name``."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < SEED_LIMIT:
         raise ValueError(f"{name} must be an integer in [0, 2**32), got {seed!r}")
-    return seed
+    return int(seed)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -159,10 +159,12 @@ def test_eval_config_refuses_bad_settings():
                          (dict(controllers=("dualguard", "dualguard")), "controller named twice: dualguard"),
                          (dict(seed=2 ** 32), r"seed must be an integer in \[0, 2\*\*32\), got 4294967296"),
                          (dict(seed=-1), "seed must be an integer"),
+                         (dict(seed=np.bool_(True)), "seed must be an integer"),
                          (dict(time_limit=-1.0), "time_limit must be positive"),
                          (dict(obs_noise=(float("nan"), 0.0, 0.0, 0.0)), "obs_noise needs 4 finite values")):
         with pytest.raises(ValueError, match=message):
             EvalConfig(**bad)
+    assert type(EvalConfig(seed=np.int64(7)).seed) is int and EvalConfig(seed=np.uint32(7)).seed == 7
     if jax.default_backend() != "gpu":
         with pytest.raises(ValueError, match="backend 'pallas' needs a GPU"):
             EvalConfig(backend="pallas")
@@ -233,13 +235,15 @@ def test_summary_leaves_out_the_step_on_which_an_episode_diverged():
     mismatch[0, 0, 3] = np.inf
     details = {"reason": np.array([[events.UNSTABLE, events.TIME_LIMIT]]), "active": active,
                "costs": np.ones((1, 2, steps)), "states": states, "mismatch": mismatch,
-               "values": np.where(np.isnan(states[..., 0]), np.nan, 0.5), "filtered": np.zeros((1, 2, steps)),
+               "values": np.where((np.arange(2)[:, None] == 0) & (np.arange(steps) == 3), 0.2, 0.5)[None],
+               "filtered": np.zeros((1, 2, steps)),
                "sample_filtered": np.zeros((1, 2, steps)), "lap_times": np.full((1, 2, 1), np.nan),
                "laps": np.zeros((1, 2)), "clearance": np.ones((1, 2)), "event_time": np.array([[0.1, 0.2]]),
                "event_xy": np.array([[[1.0, 2.0], [np.nan, np.nan]]])}
     row = summarize(["dualguard"], details, {"dualguard": {"median_ms": 1.0, "p90_ms": 1.0}}, (0.1, 0.1),
                     0.02)["controllers"]["dualguard"]
-    assert row["speed_mps"] == 1.0 and row["min_value"] == 0.5
+    # V, cost and filter flags of that step are of the state it left: its V still counts
+    assert row["speed_mps"] == 1.0 and row["min_value"] == 0.2
     assert row["max_mismatch_mps"] == row["p95_mismatch_mps"] == 0.05
     assert row["failures"] == 1 and row["failure_events"][0]["x"] == 1.0
 

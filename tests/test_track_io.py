@@ -190,6 +190,21 @@ def test_open_centre_line_is_refused(tmp_path, spacing):
         read_csv(p, spacing=spacing)
 
 
+@pytest.mark.parametrize("start", [0, 6])
+def test_a_closed_loop_whose_longest_straight_closes_it_loads(tmp_path, start):
+    """Bends sampled densely, each straight one segment: listed from where the longest
+    straight ends, the closing segment is that straight, carrying on along the line."""
+    def arc(cx, cy, a0):
+        a = np.linspace(a0, a0 + np.pi / 2, 12)
+        return np.stack([cx + 1.5 * np.cos(a), cy + 1.5 * np.sin(a)], 1)
+
+    loop = np.concatenate([arc(8.5, 1.5, -np.pi / 2), arc(8.5, 3.5, 0.0), arc(1.8, 3.5, np.pi / 2),
+                           arc(1.5, 1.5, np.pi)])
+    p = tmp_path / "rounded.csv"
+    p.write_text(rows(np.roll(loop, -start, axis=0)))
+    assert read_csv(p, spacing=0.05).length == pytest.approx(27.15, abs=0.05)
+
+
 def test_closed_loops_with_long_segments_still_load(tmp_path):
     # A stadium given by its bends and one point mid-straight: the closing segment (3 m) is
     # ten times the median spacing but shorter than the other straight (6 m).

@@ -12,9 +12,10 @@ Formats:
 In both CSV formats lines starting with ``#`` are comments, a UTF-8 byte-order mark is
 dropped and the centre line must be a closed loop: a last point within 1% of the
 median spacing of the first is taken as the first repeated and dropped, and a closing
-gap more than 4 times the median spacing (and longer than every other segment) is
-refused as an open line. Every reader raises :class:`TrackError` naming the file;
-writers are atomic, so a failed write leaves nothing behind.
+gap more than 4 times the median spacing, longer than every other segment and turning
+by more than 45 degrees from the line at both ends is refused as an open line. Every
+reader raises :class:`TrackError` naming the file; writers are atomic, so a failed
+write leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
 # first repeated; above OPEN (and longer than every other segment) the line is open.
 _CLOSE_REPEAT = 1e-2
 _CLOSE_OPEN = 4.0
+_CLOSE_TURN = 45.0  # degrees: an open line's closing chord turns more at both ends
 
 
 def _read_text(path: pathlib.Path) -> str:
@@ -108,12 +110,26 @@ def _closed_loop(path: pathlib.Path, xy: np.ndarray, lines: list[int]) -> np.nda
         keep, step = keep[:-1], step[:-1]
         median = float(np.median(step))
     gap = float(np.linalg.norm(xy[keep[-1]] - xy[0]))
-    if gap > _CLOSE_OPEN * median and gap > step.max():
+    if gap > _CLOSE_OPEN * median and gap > step.max() and _closing_turns_sharply(xy[keep]):
         raise TrackError(f"{path}: the centre line is not a closed loop: the gap from the last point (line "
                          f"{lines[keep[-1]]}) back to the first (line {lines[0]}) is {gap:.4g} m, "
                          f"{gap / median:.1f} times the median spacing {median:.4g} m; the track must be a "
                          f"closed loop (the last point joins the first)")
     return keep
+
+
+def _closing_turns_sharply(xy: np.ndarray) -> bool:
+    """Whether the closing segment of ``xy (K, 2)`` turns by more than ``_CLOSE_TURN``
+    degrees from the line at both of its ends: the chord across an open stage does (a
+    semicircle's by 90 degrees), a straight left implicit in a closed loop carries on
+    along the line."""
+    before, closing, after = xy[-1] - xy[-2], xy[0] - xy[-1], xy[1] - xy[0]
+
+    def turn(a, b):
+        cos = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+        return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+
+    return turn(before, closing) > _CLOSE_TURN and turn(closing, after) > _CLOSE_TURN
 
 
 def _located(err: TrackError, path: pathlib.Path, points: np.ndarray, lines: list[int], scale: float) -> TrackError:

@@ -12,7 +12,7 @@
 
   Steering: hinge knuckles with position servos. sim/plant.py maps the bicycle angle
   delta (|delta| <= 25 deg) to Ackermann wheel angles; the inner wheel then needs up to
-  29.4 deg, hence the 32 deg joint range (the actuators inherit it as ctrlrange).
+  29.3 deg, hence the 32 deg joint range (the actuators inherit it as ctrlrange).
 
   Drive: a velocity servo per wheel; sim/plant.py sets each wheel's spin target to its
   rolling speed on the kinematic turning circle (an electronic differential).

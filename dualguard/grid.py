@@ -195,8 +195,7 @@ class GridField:
             if not np.all(np.isfinite(np.asarray(outside, np.float32))):
                 raise ValueError(f"outside values must be finite in float32, got {outside}")
         pad = [(0, 1) if p else (0, 0) for p in spec.periodic] + [(0, 0)]
-        padded = np.pad(values, pad, mode="wrap")
-        table = jnp.asarray(padded.reshape(-1), dtype=jnp.float32)
+        table = jnp.asarray(np.pad(stored, pad, mode="wrap").reshape(-1))
         return cls(table, spec, channels, outside)
 
     def lookup_parts(self, x: Sequence, channels: Sequence[int] | None = None) -> tuple:

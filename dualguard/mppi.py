@@ -241,7 +241,8 @@ class PlanInfo:
         weights: ``(K,)`` softmax weights (sum to 1).
         filter_mask: ``(K, H)`` steps where the sample filter replaced the control
             (None without ``record``).
-        filter_fraction: ``()`` fraction of sampled steps the filter replaced.
+        filter_fraction: ``()`` fraction of sampled steps the filter replaced (0 when
+            the state is not finite).
         output_filtered: ``()`` whether the output filter (or Shield repair) changed ``u``.
         nominal: ``(H, nu)`` the optimised sequence before shifting (``nominal[0]`` is
             ``u`` before the output filter).
@@ -527,7 +528,9 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     u, changed = jnp.where(state_ok, u, nominal[0]), changed & state_ok
     value = guard.value(x) if guard is not None else jnp.zeros((), jnp.float32)
     shifted = jnp.concatenate([nominal[1:], nominal[-1:]], axis=0)
-    fraction = jnp.sum(out.filtered_steps) / (config.samples * config.horizon)
+    # Samples from a non-finite state read the outside value, so the filter "replaced" all
+    # of them; none of that reaches the car, so none is counted.
+    fraction = jnp.where(state_ok, jnp.sum(out.filtered_steps) / (config.samples * config.horizon), 0.0)
     info = PlanInfo(out.states, out.costs, weights, out.filtered, fraction, changed, nominal, value, state_ok, finite)
     return PlannerState(shifted, state.key), u, info
 

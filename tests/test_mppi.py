@@ -178,7 +178,7 @@ def test_nan_state_is_flagged_and_keeps_the_warm_start(problem, name):
     state, _, _ = mppi.plan(cfg, mppi.init(cfg, jax.random.PRNGKey(0)), x0, guard, task)
     _, u, info = mppi.plan(cfg, state, jnp.array([np.nan, 0.0, 0.0]), guard, task)
     assert not bool(info.state_ok) and not bool(info.output_filtered)
-    assert int(info.finite_samples) == 0
+    assert int(info.finite_samples) == 0 and float(info.filter_fraction) == 0.0
     np.testing.assert_array_equal(np.asarray(u), np.asarray(state.nominal[0]))
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import pathlib
 import zipfile
@@ -130,11 +131,18 @@ def load_external_grid(path) -> ValueGrid:
     ``y``, ``theta`` (uniformly spaced; ``theta`` periodic over ``2 pi``, given with or
     without its repeated end point).
     """
+    return load_external_grid_with_digest(path)[0]
+
+
+def load_external_grid_with_digest(path) -> tuple[ValueGrid, str]:
+    """:func:`load_external_grid` and the SHA-256 (hex) of the bytes it read: the file is
+    read once, so the digest is of the grid that was loaded even if the file changes."""
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such value grid file")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        data = path.read_bytes()
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
             missing = {"values", "x", "y", "theta"} - set(z.files)
             if missing:
                 raise ValueError(f"needs arrays values, x, y, theta; missing {sorted(missing)}")
@@ -160,6 +168,6 @@ def load_external_grid(path) -> ValueGrid:
         raise ValueError(f"{path}: theta must cover one period 2*pi, covers {spacing[2] * shape[2]:.6f}")
     spec = GridSpec(tuple(float(a[0]) for a in axes), tuple(spacing), shape, (False, False, True))
     try:
-        return ValueGrid.from_values(spec, values)
+        return ValueGrid.from_values(spec, values), hashlib.sha256(data).hexdigest()
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from err

@@ -1,5 +1,6 @@
 """Value files: round trip, fingerprints, stale and corrupted files, external grids, the cache."""
 
+import hashlib
 import json
 import math
 
@@ -8,7 +9,8 @@ import pytest
 
 from dualguard.cache import cached_path, cached_value_file
 from dualguard.grid import GridSpec, ValueGrid
-from dualguard.value_file import (StaleValueFileError, fingerprint, load_external_grid, load_value_file,
+from dualguard.value_file import (StaleValueFileError, fingerprint, load_external_grid,
+                                  load_external_grid_with_digest, load_value_file,
                                   save_value_file)
 
 SPEC = GridSpec.from_bounds((-1, -1, -math.pi), (1, 1, math.pi), (9, 7, 8), (False, False, True))
@@ -146,6 +148,9 @@ def test_external_grid(tmp_path):
     np.savez(path, values=values, x=x, y=y, theta=theta)
     grid = load_external_grid(path)
     assert grid.spec.shape == (9, 7, 8) and grid.spec.periodic == (False, False, True)
+    same, digest = load_external_grid_with_digest(path)
+    assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
+    np.testing.assert_array_equal(same.values(), grid.values())
     np.testing.assert_allclose(grid.values(), values[:, :, :-1], atol=1e-6)
     np.savez(path, values=values, x=x[::-1], y=y, theta=theta)
     with pytest.raises(ValueError, match="increasing"):

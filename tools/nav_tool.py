@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import pathlib
 import sys
@@ -16,7 +15,7 @@ from dualguard.cache import cached_value_file
 from dualguard.grid import ValueGrid
 from dualguard.reach import SolverConfig, solve_brt
 from dualguard.files import atomic_write_bytes
-from dualguard.value_file import load_external_grid
+from dualguard.value_file import load_external_grid_with_digest
 from sim.randomize import check_seed
 from sim.timing import plan_latencies
 from tools.common import (CommandError, check_new_file, device_description, dumps, mean_se, parse_threshold,
@@ -120,9 +119,8 @@ class NavCommand:
 
     def _guard(self, world, model, log):
         if self.value_file is not None:
-            guard = load_external_grid(self.value_file)
+            guard, digest = load_external_grid_with_digest(self.value_file)
             nav.check_grid_covers(world, guard.spec, self.value_file)
-            digest = hashlib.sha256(self.value_file.read_bytes()).hexdigest()
             return guard, {"source": str(self.value_file), "sha256": digest}
         spec = nav.grid_spec(world, self.resolution)
         solver = SolverConfig()

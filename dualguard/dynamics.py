@@ -173,6 +173,12 @@ class _Model:
         out.update(dataclasses.asdict(self))
         return out
 
+    def reach_params(self) -> dict:
+        """The parameters an HJ solve reads (:meth:`params` without the planner's
+        integrator, which the solve never uses), for BRT fingerprints: an RK4 planner
+        reuses the Euler planner's BRT."""
+        return {k: v for k, v in self.params().items() if k != "integrator"}
+
     def _d_parts(self, d) -> Parts:
         if d is None:
             return tuple(0.0 for _ in range(self.nd))

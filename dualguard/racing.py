@@ -152,7 +152,7 @@ class BrtSettings:
 
     def recipe(self, track: Track) -> dict:
         spec = brt_grid(track, self.resolution, self.headings)
-        return {"kind": "track_brt", "track": track.fingerprint(), "model": self.model.params(),
+        return {"kind": "track_brt", "track": track.fingerprint(), "model": self.model.reach_params(),
                 "footprint": dataclasses.asdict(self.footprint), "grid": spec.to_dict(),
                 "solver": dataclasses.asdict(self.solver), "pad": self.pad}
 

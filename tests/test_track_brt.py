@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dualguard import racing
-from dualguard.dynamics import KinematicBicycle
+from dualguard import nav, racing
+from dualguard.dynamics import DubinsCar, KinematicBicycle
 from dualguard.reach import SolverConfig
 from dualguard.track import load_track, signed_distance
 from dualguard.cache import cached_path
-from dualguard.value_file import StaleValueFileError, save_value_file
+from dualguard.value_file import StaleValueFileError, fingerprint, save_value_file
 from tools.cli import main
 
 COARSE = racing.BrtSettings(resolution=0.1, headings=32)
@@ -79,6 +79,19 @@ def test_fingerprint_tracks_every_ingredient():
     prints = {racing.fingerprint_of(track, s) for s in [base, *variants]}
     assert len(prints) == len(variants) + 1
     assert racing.fingerprint_of(load_track("oval"), base) != racing.fingerprint_of(track, base)
+
+
+def test_the_planner_integrator_is_not_part_of_the_brt():
+    """The HJ solve reads f, u*_safe and the worst disturbance, never the discrete step,
+    so an RK4 planner reuses the Euler planner's BRT (for racing and for nav)."""
+    track = load_track("rc_lab")
+    rk4 = dataclasses.replace(racing.BrtSettings(), model=KinematicBicycle(integrator="rk4"))
+    assert racing.fingerprint_of(track, rk4) == racing.fingerprint_of(track, racing.BrtSettings())
+    world = nav.NavWorld.random(0, 5)
+    spec = nav.grid_spec(world, (21, 21, 16))
+    recipes = [nav.brt_recipe(world, DubinsCar(integrator=i), spec, SolverConfig()) for i in ("euler", "rk4")]
+    assert fingerprint(recipes[0]) == fingerprint(recipes[1])
+    assert "integrator" not in recipes[0]["model"] and recipes[0]["model"]["model"] == "DubinsCar"
 
 
 def test_stale_file_is_refused_with_both_fingerprints(tmp_path, monkeypatch):

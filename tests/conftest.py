@@ -1,4 +1,5 @@
-"""Test configuration: CPU only, deterministic hypothesis runs."""
+"""Test configuration: JAX on the CPU unless ``JAX_PLATFORMS`` says otherwise (``cuda`` runs
+the compiled Pallas kernel in tests/test_mppi.py), deterministic hypothesis runs."""
 
 import os
 

@@ -120,21 +120,7 @@ def plan(config, nominal, x0, noise, guard, task):
     u = new_nominal[0].copy()
     changed = False
     if config.cost_source == "shield" and config.repair_steps:
-        span = hi - lo
-        target = (1 - config.shield_gamma) * lookup(spec, table, outside, np.asarray(x0, np.float64))[0]
-        for _ in range(config.repair_steps):
-            x1 = bicycle_step(np.asarray(x0, np.float64), u, config.dt, model.wheelbase)
-            v1, g1 = lookup(spec, table, outside, x1)
-            th = x0[2]
-            jac = config.dt * np.array([[math.cos(th), 0.0], [math.sin(th), 0.0],
-                                        [math.tan(u[1]) / model.wheelbase,
-                                         u[0] / (model.wheelbase * math.cos(u[1]) ** 2)]])
-            direction = (g1 @ jac) * span
-            direction /= np.linalg.norm(direction) + 1e-9
-            if v1 < target:
-                new = np.clip(u + config.repair_rate * span * direction, lo, hi)
-                changed |= bool(np.any(new != u))
-                u = new
+        u, changed = shield_repair(config, guard, x0, u)
     if config.filter_output:
         v, g = lookup(spec, table, outside, np.asarray(x0, np.float64))
         if v <= config.filter_threshold:
@@ -142,3 +128,32 @@ def plan(config, nominal, x0, noise, guard, task):
             changed = True
     return dict(states=states, controls=controls, filtered=filtered, costs=costs, weights=w,
                 nominal=new_nominal, u=u, changed=changed)
+
+
+def shield_repair(config, guard, x0, u):
+    """Shield-MPPI's repair of ``u`` at ``x0``: ``(u, changed)``, with the analytic
+    Jacobian of the bicycle's Euler step."""
+    model = config.model
+    spec = guard.spec
+    table = guard.field.node_values().astype(np.float64)
+    outside = guard.field.outside[0]
+    lo, hi = (np.asarray(b, np.float64) for b in model.control_bounds())
+    x0 = np.asarray(x0, np.float64)
+    u = np.asarray(u, np.float64).copy()
+    span = hi - lo
+    target = (1 - config.shield_gamma) * lookup(spec, table, outside, x0)[0]
+    changed = False
+    for _ in range(config.repair_steps):
+        x1 = bicycle_step(x0, u, config.dt, model.wheelbase)
+        v1, g1 = lookup(spec, table, outside, x1)
+        th = x0[2]
+        jac = config.dt * np.array([[math.cos(th), 0.0], [math.sin(th), 0.0],
+                                    [math.tan(u[1]) / model.wheelbase,
+                                     u[0] / (model.wheelbase * math.cos(u[1]) ** 2)]])
+        direction = (g1 @ jac) * span
+        direction /= np.linalg.norm(direction) + 1e-9
+        if v1 < target:
+            new = np.clip(u + config.repair_rate * span * direction, lo, hi)
+            changed |= bool(np.any(new != u))
+            u = new
+    return u, changed

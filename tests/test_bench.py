@@ -129,7 +129,7 @@ def test_xla_cpu_threads_rejects_bad_counts(capsys):
 def test_bench_brt_json(cache, capsys):
     assert main(["bench", "brt", "--json", "--tracks", "oval", "--resolution", "0.2", "--headings", "16"]) == 0
     (row,) = _rows(capsys)
-    assert row["track"] == "oval" and row["backend"] == "cpu" and row["converged"] in (True, False)
+    assert row["track"] == "oval" and row["backend"] == "cpu" and row["converged"] is True
     assert row["cells"] == row["grid_shape"][0] * row["grid_shape"][1] * 16
     assert row["seconds"] > 0 and row["cold_seconds"] > 0
 

@@ -33,7 +33,7 @@ def test_safe_control_and_worst_disturbance_match_brute_force(model):
         d = model.worst_disturbance(jnp.asarray(x), jnp.asarray(grad))
         closed = float(np.dot(grad, model.f(jnp.asarray(x), u, d)))
         assert closed == pytest.approx(float(model.hamiltonian(jnp.asarray(x), jnp.asarray(grad))), abs=1e-5)
-        assert closed >= _brute_force_safe(model, x, grad) - 1e-4
+        assert closed == pytest.approx(_brute_force_safe(model, x, grad), abs=1e-4)  # the optimum is a corner
         lo, hi = model.control_bounds()
         assert np.all(np.asarray(u) >= lo - 1e-6) and np.all(np.asarray(u) <= hi + 1e-6)
 

@@ -62,6 +62,29 @@ def test_node_gradient_is_central_difference(grid):
     assert g[i, j, k, 2] == pytest.approx((values[i, j, 1] - values[i, j, -1]) / (2 * spec.spacing[2]), rel=1e-5)
 
 
+def test_node_gradient_at_every_node_against_a_loop(grid):
+    """Every node, ends included, against differences written out one node at a time:
+    central inside, one-sided at the ends of ordinary axes, wrapped on the periodic one."""
+    spec, values, vg = grid
+    g = vg.field.node_values()[..., 1:]
+    values = np.asarray(values, np.float64)
+    expected = np.zeros(values.shape + (3,))
+    for node in np.ndindex(values.shape):
+        for a in range(3):
+            n, h = spec.shape[a], spec.spacing[a]
+            step = lambda d: node[:a] + (node[a] + d,) + node[a + 1:]
+            wrap = lambda d: node[:a] + ((node[a] + d) % n,) + node[a + 1:]
+            if spec.periodic[a]:
+                expected[node + (a,)] = (values[wrap(1)] - values[wrap(-1)]) / (2 * h)
+            elif node[a] == 0:
+                expected[node + (a,)] = (values[step(1)] - values[node]) / h
+            elif node[a] == n - 1:
+                expected[node + (a,)] = (values[node] - values[step(-1)]) / h
+            else:
+                expected[node + (a,)] = (values[step(1)] - values[step(-1)]) / (2 * h)
+    np.testing.assert_allclose(g, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_outside_and_nan_are_unsafe_and_finite(grid):
     spec, values, vg = grid
     pts = jnp.array([[5.0, 0.0, 0.0], [0.0, -3.0, 0.0], [np.nan, 0.0, 0.0], [0.0, 0.0, np.nan], [0.0, 0.0, np.inf]])

@@ -11,6 +11,7 @@ import pytest
 from dualguard import mppi
 from dualguard.controllers import CONTROLLER_NAMES, controller_config, parse_controllers
 from dualguard.dynamics import KinematicBicycle
+from dualguard.filters import shield_repair
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.tasks import NavigationTask
 from tests import reference_mppi
@@ -36,16 +37,34 @@ def problem():
     return base, guard, task, x0
 
 
-@pytest.mark.parametrize("name", CONTROLLER_NAMES)
-def test_planner_matches_numpy_algorithm_1(problem, name):
-    base, guard, task, x0 = problem
+# Two starts: in the filter band (every sample filtered, the output filter acts) and
+# further out (about half of the sample steps filtered, the rollouts spread apart).
+STARTS = {"in_band": None, "mixed": (-0.5, -0.2, 0.05)}
+
+
+def _comparison_inputs(problem, name, start):
+    """``(config, state, x0, noise)`` of the comparison with the NumPy loop."""
+    base, _, _, x0 = problem
     cfg = controller_config(name, base)
     state = mppi.init(cfg, jax.random.PRNGKey(3))
     state = dataclasses.replace(state, nominal=state.nominal + jnp.linspace(0, 0.2, cfg.horizon)[:, None])
     noise = mppi.sample_noise(cfg, jax.random.PRNGKey(7))
+    x0 = x0 if STARTS[start] is None else jnp.asarray(STARTS[start], jnp.float32)
+    return cfg, state, x0, noise
+
+
+def _reference(cfg, state, x0, noise, guard, task):
+    return reference_mppi.plan(cfg, np.asarray(state.nominal, np.float64), np.asarray(x0, np.float64),
+                               np.asarray(noise, np.float64), guard, task)
+
+
+@pytest.mark.parametrize("start", STARTS)
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_planner_matches_numpy_algorithm_1(problem, name, start):
+    _, guard, task, _ = problem
+    cfg, state, x0, noise = _comparison_inputs(problem, name, start)
     new_state, u, info = jax.jit(mppi.plan_with_noise, static_argnums=0)(cfg, state, x0, guard, task, noise)
-    ref = reference_mppi.plan(cfg, np.asarray(state.nominal, np.float64), np.asarray(x0, np.float64),
-                              np.asarray(noise, np.float64), guard, task)
+    ref = _reference(cfg, state, x0, noise, guard, task)
     np.testing.assert_array_equal(np.asarray(info.filter_mask), ref["filtered"])
     np.testing.assert_allclose(np.asarray(info.rollouts), ref["states"], atol=2e-5)
     np.testing.assert_allclose(np.asarray(info.costs), ref["costs"], rtol=2e-5, atol=1e-3)
@@ -57,20 +76,52 @@ def test_planner_matches_numpy_algorithm_1(problem, name):
 
 
 def test_reference_problem_exercises_every_switch(problem):
-    """The comparison above is only meaningful if filters, penalties and repair act."""
-    base, guard, task, x0 = problem
-    results = {}
-    for name in ("dualguard", "obs_penalty", "brt_penalty", "shield_mppi", "obs_penalty_lrf"):
-        cfg = controller_config(name, base)
-        state = mppi.init(cfg, jax.random.PRNGKey(3))
-        noise = mppi.sample_noise(cfg, jax.random.PRNGKey(7))
-        results[name] = reference_mppi.plan(cfg, np.asarray(state.nominal, np.float64), np.asarray(x0),
-                                            np.asarray(noise, np.float64), guard, task)
-    assert results["dualguard"]["filtered"].mean() > 0.05
-    assert results["dualguard"]["changed"] and results["obs_penalty_lrf"]["changed"]
-    assert results["obs_penalty"]["costs"].max() >= base.penalty
-    assert results["brt_penalty"]["costs"].max() >= base.penalty
-    assert results["shield_mppi"]["costs"].max() > results["obs_penalty_lrf"]["costs"].min()
+    """The comparison above is only meaningful if filters, penalties and repair act, on
+    the inputs it compares: each switch is checked against the same plan without it."""
+    _, guard, task, _ = problem
+
+    def run(name, start, **changes):
+        cfg, state, x0, noise = _comparison_inputs(problem, name, start)
+        return _reference(cfg.with_(**changes), state, x0, noise, guard, task)
+
+    in_band, mixed = run("dualguard", "in_band"), run("dualguard", "mixed")
+    assert in_band["filtered"].all() and in_band["changed"]
+    assert 0.2 < mixed["filtered"].mean() < 0.8 and not mixed["changed"]
+    assert mixed["filtered"].any(1).sum() > mixed["filtered"].all(1).sum()  # samples differ in where
+    assert np.ptp(mixed["states"][:, -1, :2], 0).min() > 0.05 and mixed["weights"].max() < 0.9
+    assert run("obs_penalty_lrf", "in_band")["changed"]
+    plain = run("obs_penalty", "in_band", cost_source="none")["costs"]
+    for name in ("obs_penalty", "brt_penalty", "shield_mppi"):
+        extra = run(name, "in_band", repair_steps=0)["costs"] - plain
+        assert extra.min() >= -1e-9 and extra.max() > 1e-6 and np.ptp(extra) > 1e-6, name
+    shield = run("shield_mppi", "in_band")
+    unrepaired = run("shield_mppi", "in_band", repair_steps=0)
+    assert shield["changed"] and not np.allclose(shield["u"], unrepaired["u"])
+
+
+def test_shield_repair_matches_the_numpy_repair(problem):
+    """The repair's gradient steps on the discrete CBF condition, against the NumPy
+    loop's, at random states and controls: some stop partway inside the control box
+    once the condition holds, some are left alone because it already held."""
+    base, guard, _, _ = problem
+    cfg = controller_config("shield_mppi", base)
+    model = cfg.model
+    lo, hi = (np.asarray(b) for b in model.control_bounds())
+    rng = np.random.default_rng(0)
+    repair = jax.jit(lambda x, u: shield_repair(model, guard, x, u, cfg.dt, cfg.shield_gamma, cfg.repair_steps,
+                                               cfg.repair_rate))
+    partway = untouched = 0
+    for _ in range(150):
+        x = np.array([rng.uniform(-1.5, 0.4), rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi)], np.float32)
+        u = rng.uniform(lo, hi).astype(np.float32)
+        repaired, did = repair(jnp.asarray(x), jnp.asarray(u))
+        expected, changed = reference_mppi.shield_repair(cfg, guard, x, u)
+        np.testing.assert_allclose(np.asarray(repaired), expected, atol=1e-4)
+        assert bool(did) == changed
+        inside = np.all(expected > lo + 1e-3) and np.all(expected < hi - 1e-3)
+        partway += changed and inside
+        untouched += not changed
+    assert partway >= 5 and untouched >= 5, (partway, untouched)
 
 
 # The Pallas kernel itself on a GPU, its interpreter elsewhere (same code, same function).

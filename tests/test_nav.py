@@ -34,12 +34,14 @@ def test_nav_json_with_obstacle_file(cache, capsys):
             "--controllers", "dualguard,obs_penalty", "--obstacles", str(obstacles),
             "--resolution", "41", "41", "24", "--out", str(out)]
     assert main(args) == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    first = capsys.readouterr()
+    assert "solving the navigation BRT" in first.err
+    report = json.loads(first.out.strip().splitlines()[-1])
     assert set(report["controllers"]) == {"dualguard", "obs_penalty"}
     for row in report["controllers"].values():
         assert FIELDS <= set(row) and row["episodes"] == 2
         assert 0.0 <= row["crash_rate"] <= 1.0 and row["comp_time_ms"] > 0
-    assert report["config"]["brt"]["converged"] in (True, False)
+    assert report["config"]["brt"]["converged"] is True
     assert report["config"]["threshold_used"] > 0
     assert json.loads(out.read_text()) == report
     # an existing --out is refused before any work, and kept
@@ -48,7 +50,7 @@ def test_nav_json_with_obstacle_file(cache, capsys):
     assert json.loads(out.read_text()) == report
     # the BRT is cached: a second run does not solve again
     assert main([*args, "--force"]) == 0
-    assert "solving" not in capsys.readouterr().err
+    assert "solving the navigation BRT" not in capsys.readouterr().err
     assert json.loads(out.read_text())["controllers"].keys() == report["controllers"].keys()
 
 

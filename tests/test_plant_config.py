@@ -63,12 +63,16 @@ def test_the_batched_env_refuses_the_warp_impl_with_the_reason(monkeypatch):
         env.make_env(load_track("oval"), plant_config=config)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"control_dt": 0.0}, {"control_dt": -0.02}, {"physics_dt": float("nan")},
-    {"speed_min": 1.5}, {"speed_max": float("inf")}, {"steer_max": 0.0}, {"steer_max": 2.0},
+@pytest.mark.parametrize("kwargs, message", [
+    ({"control_dt": 0.0}, "control_dt must be a positive finite number"),
+    ({"control_dt": -0.02}, "control_dt must be a positive finite number"),
+    ({"physics_dt": float("nan")}, "physics_dt must be a positive finite number"),
+    ({"speed_min": 1.5}, "need finite speed_min <= speed_max"),
+    ({"speed_max": float("inf")}, "need finite speed_min <= speed_max"),
+    ({"steer_max": 0.0}, "steer_max must lie in"), ({"steer_max": 2.0}, "steer_max must lie in"),
 ])
-def test_bad_config_values(kwargs):
-    with pytest.raises(ValueError):
+def test_bad_config_values(kwargs, message):
+    with pytest.raises(ValueError, match=message):
         P.PlantConfig(**kwargs)
 
 
@@ -84,12 +88,14 @@ def test_model_without_the_car_parts():
         P.load_plant(xml=_car_xml(**{'name="drive_rr"': 'name="motor_rr"'}))
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"mass_scale": (1.2, 0.8)}, {"friction_scale": (0.0, 1.0)}, {"gain_scale": (1.0, float("nan"))},
-    {"lag_tau": (-0.1, 0.1)},
+@pytest.mark.parametrize("kwargs, message", [
+    ({"mass_scale": (1.2, 0.8)}, "mass_scale must satisfy finite lo <= hi"),
+    ({"friction_scale": (0.0, 1.0)}, "friction_scale must be > 0"),
+    ({"gain_scale": (1.0, float("nan"))}, "gain_scale must satisfy finite lo <= hi"),
+    ({"lag_tau": (-0.1, 0.1)}, "lag_tau must be >= 0"),
 ])
-def test_bad_randomisation_ranges(kwargs):
-    with pytest.raises(ValueError):
+def test_bad_randomisation_ranges(kwargs, message):
+    with pytest.raises(ValueError, match=message):
         R.RandomizationConfig(**kwargs)
 
 

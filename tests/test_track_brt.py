@@ -133,13 +133,15 @@ def test_brt_command_reports_and_reuses(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
     args = ["brt", "oval", "--resolution", "0.1", "--headings", "32", "--json"]
     assert main(args) == 0
-    report = json.loads(capsys.readouterr().out)
+    first = capsys.readouterr()
+    assert "building the BRT of oval" in first.err
+    report = json.loads(first.out)
     for key in ("grid_shape", "cells", "horizon", "max_change", "converged", "wall_time", "safe_fraction",
                 "fingerprint"):
         assert key in report
     assert main(args) == 0
     captured = capsys.readouterr()
-    assert "building" not in captured.err and json.loads(captured.out)["fingerprint"] == report["fingerprint"]
+    assert "building the BRT of oval" not in captured.err and json.loads(captured.out)["fingerprint"] == report["fingerprint"]
     assert main(args + ["--disturbance", "0.2", "0.1"]) == 0
     assert json.loads(capsys.readouterr().out)["fingerprint"] != report["fingerprint"]
 

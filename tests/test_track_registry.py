@@ -116,9 +116,15 @@ def test_commands(tmp_path, capsys):
             run_show(TrackShow(**dict(dict(name="oval", out=tmp_path / "s.png", brt=False), **bad)))
 
 
-def test_cli_help_comes_from_field_docstrings():
-    tyro = pytest.importorskip("tyro")
+def test_cli_help_comes_from_field_docstrings(capsys, monkeypatch):
+    import tyro
+
+    monkeypatch.setenv("COLUMNS", "250")  # no wrapping inside the phrases looked for
     cfg = tyro.cli(TrackNew, args=["--seed", "3", "--out", "x.json", "--width-min", "1.0"])
     assert cfg.seed == 3 and cfg.width_min == 1.0
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         tyro.cli(TrackImport, args=["--help"])
+    assert stop.value.code == 0
+    shown = " ".join(capsys.readouterr().out.split())
+    for doc in ("Multiplies coordinates and widths of a CSV", "Overwrite an existing output file."):
+        assert doc in shown

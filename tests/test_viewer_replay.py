@@ -255,8 +255,28 @@ def test_view_command_errors_are_one_line():
         _run(track="moon")
     with pytest.raises(FileNotFoundError, match="no such replay directory"):
         _run(replay=pathlib.Path("/nonexistent/eval"))
-    for err in (CommandError("x"), ValueError("x"), FileNotFoundError("x"), PortInUseError("x")):
-        assert isinstance(err, (CommandError, ValueError, FileNotFoundError, RuntimeError)), "the CLI prints these"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--export", "x.html"], "--export needs --replay DIR"),
+    (["--controller", "fastest"], "unknown controller 'fastest'"),
+    (["--track", "moon"], "unknown track 'moon'"),
+    (["--replay", "/nonexistent/eval"], "no such replay directory"),
+    (["--port", "BUSY"], "port BUSY on 127.0.0.1 is in use"),
+])
+def test_the_cli_prints_view_errors_as_one_line(capsys, args, message):
+    """``dualguard view`` through the console script: exit status 2 and one line on stderr."""
+    from tools.cli import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = str(busy.getsockname()[1])
+        args = [port if a == "BUSY" else a for a in args]
+        assert main(["view", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("dualguard: error: ")
+    assert message.replace("BUSY", port) in err
 
 
 def test_a_port_in_use_is_refused_before_starting():

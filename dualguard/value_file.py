@@ -77,6 +77,14 @@ def save_value_file(path, grid: ValueGrid, recipe: dict, info: dict | None = Non
     return fp
 
 
+def _open_npz(data: bytes):
+    """``np.load`` of an ``.npz`` archive's bytes; anything else is refused as such (numpy
+    would read it as a pickle and suggest ``allow_pickle``, which is not the problem)."""
+    if not data.startswith(b"PK"):
+        raise ValueError("not an .npz archive")
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
 def load_value_file(path, expected_fingerprint: str | None = None, rebuild_hint: str = "") -> ValueFile:
     """Reads a value file, checking its integrity and (optionally) its fingerprint.
 
@@ -90,7 +98,7 @@ def load_value_file(path, expected_fingerprint: str | None = None, rebuild_hint:
         hint = f"; build it with: {rebuild_hint}" if rebuild_hint else ""
         raise FileNotFoundError(f"{path}: no value file here{hint}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with _open_npz(path.read_bytes()) as z:
             needed = {"values", "spec", "recipe", "fingerprint", "values_sha256", "format_version"}
             missing = needed - set(z.files)
             if missing:
@@ -142,7 +150,7 @@ def load_external_grid_with_digest(path) -> tuple[ValueGrid, str]:
         raise FileNotFoundError(f"{path}: no such value grid file")
     try:
         data = path.read_bytes()
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        with _open_npz(data) as z:
             missing = {"values", "x", "y", "theta"} - set(z.files)
             if missing:
                 raise ValueError(f"needs arrays values, x, y, theta; missing {sorted(missing)}")

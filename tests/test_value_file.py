@@ -94,6 +94,18 @@ def test_truncated_and_damaged_files_name_the_file(tmp_path):
         assert str(damaged) in str(err.value)
 
 
+@pytest.mark.parametrize("content", [b"# dualguard\nA README, not a grid.\n", b"\x80\x04K\x01.", b""])
+def test_a_file_that_is_no_npz_is_named_as_such(tmp_path, content):
+    """Text, a pickle or an empty file: said to be no .npz archive, without numpy's advice
+    to load it with allow_pickle."""
+    path = tmp_path / "grid.npz"
+    path.write_bytes(content)
+    for load in (load_value_file, load_external_grid):
+        with pytest.raises(ValueError, match="not an .npz archive") as err:
+            load(path)
+        assert str(path) in str(err.value) and "pickle" not in str(err.value)
+
+
 def test_cache_rebuilds_a_truncated_file(tmp_path, monkeypatch):
     monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path))
     path = cached_path("t", RECIPE)

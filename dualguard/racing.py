@@ -210,6 +210,14 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
     return cached_value_file(f"brt-{track.name}", recipe, make, path=path, rebuild=rebuild, log=log)
 
 
+def auto_threshold(guard: ValueGrid, model: KinematicBicycle, dt: float) -> float:
+    """The filter threshold of ``--threshold auto``: one control step's worst fall of ``V``
+    plus the grid's error (:func:`dualguard.filters.recommended_threshold`), to 4 decimals."""
+    from dualguard import filters
+
+    return round(filters.recommended_threshold(guard, model, dt), 4)
+
+
 def default_planner(model: KinematicBicycle = KinematicBicycle(), **overrides) -> mppi.MPPIConfig:
     """Planner settings for racing (the paper's 1000 samples x 100 steps at 50 Hz); the warm
     start is 1 m/s straight ahead, moved into the model's control box if that lies outside it."""
@@ -235,14 +243,20 @@ class RacingSetup:
 
 def load_setup(track_name: str = "rc_lab", settings: BrtSettings = BrtSettings(), brt_path=None,
                build: bool = True, log: Callable[[str], None] = print, **planner) -> RacingSetup:
-    """Loads the track, its BRT (cached) and the racing task."""
+    """Loads the track, its BRT (cached) and the racing task.
+
+    The planner settings (``base_config``) are :func:`default_planner`'s with ``planner``'s
+    overrides; unless those name ``filter_threshold``, its threshold is
+    :func:`auto_threshold` of this BRT, the one that keeps filtered runs out of ``V < 0``.
+    """
     track = load_track(track_name)
     vf = track_brt(track, settings, path=brt_path, build=build, log=log)
-    if vf.info.get("converged") is False:
-        log(f"warning: the BRT of {track.name} did not converge by its {vf.info.get('horizon')} s horizon "
-            f"(max change {vf.info.get('max_change', float('nan')):.2g} near the zero level, "
-            f"{vf.info.get('sign_changes')} sign changes in the last chunk): its safe set may hold states "
-            f"that are not safe")
+    warning = reach.convergence_warning(vf.info, f"the BRT of {track.name}")
+    if warning:
+        log(warning)
     field = track_field(track, field_spec(vf.grid.spec))
     task = RacingTask(field, v_max=settings.model.speed_range[1], footprint=settings.footprint)
-    return RacingSetup(track, vf.grid, task, default_planner(settings.model, **planner), vf)
+    base = default_planner(settings.model, **planner)
+    if "filter_threshold" not in planner:
+        base = base.with_(filter_threshold=auto_threshold(vf.grid, base.model, base.dt))
+    return RacingSetup(track, vf.grid, task, base, vf)

@@ -84,6 +84,17 @@ class ReachReport:
         return dataclasses.asdict(self)
 
 
+def convergence_warning(info: dict, what: str) -> str | None:
+    """The warning to print for a loaded BRT whose solve report ``info`` (a
+    :meth:`ReachReport.to_dict`) says it did not converge, or None."""
+    if info.get("converged") is not False:
+        return None
+    return (f"warning: {what} did not converge by its {info.get('horizon')} s horizon "
+            f"(max change {info.get('max_change', float('nan')):.2g} near the zero level, "
+            f"{info.get('sign_changes')} sign changes in the last chunk): its safe set may hold states "
+            f"that are not safe")
+
+
 class HJModel(hj.Dynamics):
     """Adapter exposing a :mod:`dualguard.dynamics` model to hj_reachability."""
 

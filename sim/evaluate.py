@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard import controllers, filters, mppi, racing
+from dualguard import controllers, mppi, racing
 from sim import closed_loop, env as env_lib, events, randomize
 from sim.timing import plan_latencies
 
@@ -111,10 +111,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
     """Runs the evaluation; see the module docstring."""
     setup = racing.load_setup(cfg.track, cfg.brt, log=log)
     setup = dataclasses.replace(setup, task=dataclasses.replace(setup.task, k_c=cfg.k_c))
-    threshold = cfg.threshold
-    if threshold is None:
-        threshold = round(filters.recommended_threshold(setup.guard, setup.base_config.model,
-                                                        setup.base_config.dt), 4)
+    threshold = setup.base_config.filter_threshold if cfg.threshold is None else cfg.threshold
     base = setup.base_config.with_(samples=cfg.samples, horizon=cfg.horizon, filter_threshold=threshold,
                                    backend=cfg.backend, record=False)
     env = env_lib.make_env(setup.track, cfg.env_config())

@@ -201,3 +201,15 @@ def test_an_arena_size_given_as_an_int_is_the_same_arena():
     assert len(prints) == 1
     with pytest.raises(ValueError, match="half_size must be a number, got True"):
         nav.NavWorld(obstacles, True)
+
+
+def test_an_unconverged_nav_brt_is_used_with_a_warning(cache, capsys):
+    """As eval warns for a track's BRT: 16 headings of the default arena stop changing
+    sign too slowly for the solver's horizon, and the run says so on stderr."""
+    args = ["nav", "--episodes", "1", "--samples", "16", "--horizon", "5", "--steps", "5", "--json",
+            "--controllers", "dualguard", "--resolution", "41", "41", "16"]
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out.strip().splitlines()[-1])
+    assert report["config"]["brt"]["converged"] is False
+    assert "warning: the navigation BRT did not converge by its" in captured.err

@@ -27,3 +27,22 @@ def test_main_job_is_eval_with_its_defaults():
 
     defaults = EvalCommand()
     assert defaults.track == "rc_lab" and defaults.controllers == "all"
+
+
+def test_the_library_example_runs():
+    """README's library example, as written: one DualGuard plan on rc_lab at the BRT's
+    auto threshold, with a control inside the model's bounds."""
+    import numpy as np
+
+    from dualguard import racing
+
+    text = (ROOT / "README.md").read_text()
+    (example,) = re.findall(r"As a library:\n\n```python\n(.*?)\n```", text, re.S)
+    scope = {}
+    exec(compile(example, "README.md (library example)", "exec"), scope)
+    setup, config, u = scope["setup"], scope["config"], np.asarray(scope["u"])
+    assert config.name == "dualguard" and config.filter_samples and config.filter_output
+    assert config.filter_threshold == racing.auto_threshold(setup.guard, config.model, config.dt)
+    lo, hi = config.model.control_bounds()
+    assert u.shape == (2,) and np.all(np.isfinite(u)) and np.all((u >= lo) & (u <= hi))
+    assert scope["info"].costs.shape == (config.samples,)

@@ -179,6 +179,19 @@ def test_an_unconverged_brt_is_loaded_with_a_warning(tmp_path, monkeypatch):
     assert not any("warning" in line for line in said)
 
 
+def test_the_setup_filters_at_the_threshold_its_brt_needs(tmp_path, monkeypatch):
+    """A library user gets the threshold ``--threshold auto`` uses (the generic 0.06 of
+    default_planner was half of what rc_lab's BRT needs), unless they name their own."""
+    from dualguard import filters
+
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
+    setup = racing.load_setup("oval", COARSE, log=lambda m: None)
+    needed = filters.recommended_threshold(setup.guard, setup.base_config.model, setup.base_config.dt)
+    assert setup.base_config.filter_threshold == round(needed, 4) != racing.default_planner().filter_threshold
+    chosen = racing.load_setup("oval", COARSE, log=lambda m: None, filter_threshold=0.3, dt=0.04)
+    assert chosen.base_config.filter_threshold == 0.3 and chosen.base_config.dt == 0.04
+
+
 def test_rebuild_hint_names_a_track_file_that_loads(tmp_path):
     import shlex
 

@@ -13,7 +13,7 @@ import numpy as np
 from dualguard import controllers, filters, mppi, nav
 from dualguard.cache import cached_value_file
 from dualguard.grid import ValueGrid
-from dualguard.reach import SolverConfig, solve_brt
+from dualguard.reach import SolverConfig, convergence_warning, solve_brt
 from dualguard.files import atomic_write_bytes
 from dualguard.value_file import load_external_grid_with_digest
 from sim.randomize import check_seed
@@ -133,6 +133,9 @@ class NavCommand:
             return ValueGrid.from_values(spec, values), report.to_dict()
 
         vf = cached_value_file("nav", recipe, build, log=log)
+        warning = convergence_warning(vf.info, "the navigation BRT")
+        if warning:
+            log(warning)
         return vf.grid, dict(vf.info, fingerprint=vf.fingerprint, source=str(vf.path))
 
     def _config(self, world, threshold, brt_info) -> dict:

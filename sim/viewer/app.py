@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from dualguard import filters, racing
+from dualguard import racing
 from sim import env as env_lib
 from sim.viewer import brt as brt_draw, gui as gui_lib, scene, server as server_lib
 from sim.viewer.car import CarKinematics, car_parts, planar_qpos, shared_plant
@@ -44,8 +44,8 @@ def load_live_setup(track: str, brt: pathlib.Path | None = None,
 
 
 def auto_threshold(setup: racing.RacingSetup) -> float:
-    """:func:`dualguard.filters.recommended_threshold` rounded, as ``dualguard eval`` uses."""
-    return round(filters.recommended_threshold(setup.guard, setup.base_config.model, setup.base_config.dt), 4)
+    """:func:`dualguard.racing.auto_threshold` of the setup's BRT and model, as ``dualguard eval`` uses."""
+    return racing.auto_threshold(setup.guard, setup.base_config.model, setup.base_config.dt)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -157,6 +157,30 @@ class BrtSettings:
                 "solver": dataclasses.asdict(self.solver), "pad": self.pad}
 
 
+def settings_from_recipe(recipe: dict) -> BrtSettings:
+    """The :class:`BrtSettings` a track's BRT was built with, from the recipe its value file
+    stores (:meth:`BrtSettings.recipe`).
+
+    Raises:
+        ValueError: the recipe is not that of a track BRT, or its settings are invalid.
+    """
+    from dualguard.dynamics import model_from_params
+
+    if not isinstance(recipe, dict) or recipe.get("kind") != "track_brt":
+        raise ValueError(f"not the recipe of a track BRT (kind {recipe.get('kind') if isinstance(recipe, dict) else None!r})")
+    try:
+        spec = GridSpec.from_dict(recipe["grid"])
+        model = model_from_params(recipe["model"])
+        if not isinstance(model, KinematicBicycle):
+            raise ValueError(f"a track BRT is of the kinematic bicycle, this one of {type(model).__name__}")
+        # The spacing brt_grid computes from the resolution, printed back as given.
+        resolution = float(f"{spec.spacing[0]:.12g}")
+        return BrtSettings(model=model, footprint=Footprint(**recipe["footprint"]), resolution=resolution,
+                           headings=spec.shape[2], solver=SolverConfig(**recipe["solver"]), pad=recipe["pad"])
+    except (KeyError, TypeError, IndexError) as err:
+        raise ValueError(f"incomplete track BRT recipe ({type(err).__name__}: {err})") from err
+
+
 def solve_track_brt(track: Track, settings: BrtSettings, progress: bool = True) -> tuple[ValueGrid, dict]:
     """Builds the failure set and solves its time-converged BRT; returns the grid and a report."""
     spec = brt_grid(track, settings.resolution, settings.headings)

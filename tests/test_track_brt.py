@@ -192,6 +192,28 @@ def test_the_setup_filters_at_the_threshold_its_brt_needs(tmp_path, monkeypatch)
     assert chosen.base_config.filter_threshold == 0.3 and chosen.base_config.dt == 0.04
 
 
+@pytest.mark.parametrize("settings", [
+    racing.BrtSettings(), COARSE, racing.BrtSettings(resolution=0.07, headings=48, pad=0.01),
+    racing.BrtSettings(model=KinematicBicycle(disturbance_max=(0.15, 0.2), speed_range=(0.5, 1.2)),
+                       footprint=racing.Footprint(radius=0.22), solver=SolverConfig(accuracy="high", band=0.2)),
+])
+def test_settings_come_back_from_the_recipe_a_brt_file_stores(settings):
+    for name in ("rc_lab", "oval"):
+        track = load_track(name)
+        back = racing.settings_from_recipe(json.loads(json.dumps(settings.recipe(track))))
+        assert racing.fingerprint_of(track, back) == racing.fingerprint_of(track, settings)
+        assert back.model == settings.model and back.headings == settings.headings
+
+
+def test_a_recipe_of_something_else_gives_no_settings():
+    with pytest.raises(ValueError, match="not the recipe of a track BRT \\(kind 'nav_brt'\\)"):
+        racing.settings_from_recipe({"kind": "nav_brt"})
+    recipe = racing.BrtSettings().recipe(load_track("oval"))
+    del recipe["footprint"]
+    with pytest.raises(ValueError, match="incomplete track BRT recipe \\(KeyError"):
+        racing.settings_from_recipe(recipe)
+
+
 def test_rebuild_hint_names_a_track_file_that_loads(tmp_path):
     import shlex
 

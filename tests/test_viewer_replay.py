@@ -108,8 +108,11 @@ def test_missing_directory_and_files_are_one_clear_line(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such replay directory"):
         replay.load_replay(tmp_path / "nope")
     (tmp_path / "summary.json").write_text("{}")
-    with pytest.raises(FileNotFoundError, match=r"missing details\.npz \(write one with: dualguard eval --out"):
+    with pytest.raises(FileNotFoundError, match=r"missing details\.npz \(dualguard eval --out DIR writes one, "
+                                                 r"DIR a new or empty folder\)"):
         replay.load_replay(tmp_path)
+    with pytest.raises(NotADirectoryError, match=f"summary.json: a file, not a replay directory: .*here: {tmp_path}"):
+        replay.load_replay(tmp_path / "summary.json")
 
 
 def test_incomplete_or_inconsistent_details_are_refused(tmp_path, eval_dir):
@@ -306,6 +309,23 @@ def test_a_stale_or_missing_brt_file_is_refused(tmp_path):
     assert "dualguard brt rc_lab" in str(err.value), "says how to rebuild"
     with pytest.raises(FileNotFoundError, match="no value file here; build it with: dualguard brt rc_lab"):
         load_live_setup("rc_lab", brt=tmp_path / "missing.npz")
+
+
+def test_a_brt_file_is_used_with_the_settings_it_was_built_with(tmp_path):
+    """`dualguard brt oval --disturbance 0.15 0.15 --resolution 0.1 --headings 32 --out F`,
+    then `view --brt F`: the viewer loads F (not a rebuild hint for the defaults), and its
+    planner's model has the file's disturbance bound."""
+    from dualguard import racing
+    from dualguard.dynamics import KinematicBicycle
+    from sim.viewer.app import load_live_setup
+
+    settings = racing.BrtSettings(model=KinematicBicycle(disturbance_max=(0.15, 0.15)), resolution=0.1, headings=32)
+    path = tmp_path / "wide.npz"
+    built = racing.track_brt(load_track("oval"), settings, path=path, progress=False, log=lambda m: None)
+    setup = load_live_setup("oval", brt=path, log=lambda m: None)
+    assert setup.brt.fingerprint == built.fingerprint
+    assert setup.base_config.model.disturbance_max == (0.15, 0.15)
+    assert setup.guard.spec.shape == built.grid.spec.shape
 
 
 def _started_replay(monkeypatch, **options):

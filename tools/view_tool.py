@@ -44,7 +44,7 @@ class ViewCommand:
     threshold: str = "auto"
     """Filter threshold on V, or 'auto' (one step's worst fall of V plus the grid's error, as `dualguard eval`)."""
     brt: pathlib.Path | None = None
-    """Value file to use instead of the cache; refused if it was built for other settings."""
+    """Value file to use instead of the cache (as `dualguard brt --out` writes), with the settings it was built with (e.g. --disturbance); refused if built for another track."""
     speed: float = 1.0
     """Simulated seconds per wall second at start, live and with --replay (not --export); the GUI changes it."""
     laps: int = 10

@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from dualguard import racing
+from dualguard.value_file import load_value_file
 from sim import env as env_lib
 from sim.viewer import brt as brt_draw, gui as gui_lib, scene, server as server_lib
 from sim.viewer.car import CarKinematics, car_parts, planar_qpos, shared_plant
@@ -31,16 +32,26 @@ READOUT_PERIOD_S = 0.25
 
 def load_live_setup(track: str, brt: pathlib.Path | None = None,
                     log: Callable[[str], None] = print) -> racing.RacingSetup:
-    """The track, its BRT and task: cached BRT (built if missing) or exactly ``brt``.
+    """The track, its BRT and task: cached BRT (built if missing) or exactly ``brt``, with
+    the settings it was built with (resolution, headings, disturbance bound, footprint,
+    solver), which the planner's model then shares.
 
     Raises:
         ValueError: unknown track; ``brt`` unreadable or stale (``StaleValueFileError``
-            names both fingerprints and the rebuild command).
+            names both fingerprints and the rebuild command), e.g. built for another
+            track or from other geometry.
         FileNotFoundError: ``brt`` does not exist.
     """
     if brt is None:
         return racing.load_setup(track, log=log)
-    return racing.load_setup(track, brt_path=pathlib.Path(brt), build=False, log=log)
+    brt = pathlib.Path(brt)
+    settings = racing.BrtSettings()
+    if brt.is_file():
+        try:
+            settings = racing.settings_from_recipe(load_value_file(brt).recipe)
+        except ValueError:
+            pass  # not a track BRT: the fingerprint check below refuses it, naming the rebuild
+    return racing.load_setup(track, settings, brt_path=brt, build=False, log=log)
 
 
 def auto_threshold(setup: racing.RacingSetup) -> float:

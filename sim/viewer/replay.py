@@ -98,8 +98,12 @@ class Replay:
         return f"{self.reasons[c][episode].replace('_', ' ')} at {end:.2f} s"
 
 
+# eval refuses a folder that holds anything without --force, so the hint names a new one.
+WRITE_ONE = "dualguard eval --out DIR writes one, DIR a new or empty folder"
+
+
 def _fail(directory: pathlib.Path, what: str) -> ValueError:
-    return ValueError(f"{directory}: not a usable eval output: {what} (write one with: dualguard eval --out {directory})")
+    return ValueError(f"{directory}: not a usable eval output: {what} ({WRITE_ONE})")
 
 
 def _object(directory: pathlib.Path, value, what: str) -> dict:
@@ -133,12 +137,14 @@ def load_replay(directory) -> Replay:
             whose geometry changed since the eval.
     """
     directory = pathlib.Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise NotADirectoryError(f"{directory}: a file, not a replay directory: give the output directory of "
+                                 f"dualguard eval (here: {directory.parent})")
     if not directory.is_dir():
         raise FileNotFoundError(f"{directory}: no such replay directory (an output directory of dualguard eval)")
     missing = [f for f in REQUIRED_FILES if not (directory / f).is_file()]
     if missing:
-        raise FileNotFoundError(f"{directory}: not an eval output, missing {', '.join(missing)} "
-                                f"(write one with: dualguard eval --out {directory})")
+        raise FileNotFoundError(f"{directory}: not an eval output, missing {', '.join(missing)} ({WRITE_ONE})")
     try:
         summary = json.loads((directory / "summary.json").read_text())
         with np.load(directory / "details.npz", allow_pickle=False) as z:

@@ -135,11 +135,22 @@ def test_bench_brt_json(cache, capsys):
 
 
 def test_bench_sim_json(cache, capsys):
+    """Physics alone: one row, and no BRT built or read for it."""
     assert main(["bench", "sim", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                  "--planners", "none", "--cars", "2", "--steps", "2", "--repeats", "1"]) == 0
-    (row,) = _rows(capsys)
+    captured = capsys.readouterr()
+    (row,) = [json.loads(line) for line in captured.out.splitlines() if line.startswith("{")]
     assert row["cars"] == 2 and row["planner"] == "none" and row["devices"] == 1
     assert row["car_seconds_per_second"] == pytest.approx(2 * 2 * 0.02 / row["seconds"])
+    assert "BRT" not in captured.err and not list(cache.rglob("brt-*.npz"))
+
+
+def test_bench_sim_prints_a_table_without_json(cache, capsys):
+    assert main(["bench", "sim", "--track", "oval", "--planners", "none", "--cars", "2", "--steps", "2",
+                 "--repeats", "1"]) == 0
+    header, rule, row = capsys.readouterr().out.splitlines()
+    assert header.split()[:5] == ["impl", "planner", "cars", "devices", "car-s/s"] and set(rule) <= {"-", " "}
+    assert row.split()[:4] == ["jax", "none", "2", "1"]
 
 
 def test_bench_brt_refuses_bad_repeats_and_no_tracks(capsys):

@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import tyro
 
 from dualguard import controllers, mppi
+from dualguard.track import load_track
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
-from tools.common import CommandError, device_description, dumps, pin_cores, size_xla_cpu_pool
+from tools.common import CommandError, device_description, dumps, pin_cores, print_table, size_xla_cpu_pool
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,8 +213,6 @@ def _planner_setup(task_name: str, track: str, resolution: float = 0.05, heading
 
 
 def _print_planner(rows):
-    from tools.common import print_table
-
     print_table(["controller", "K", "H", "backend", "block", "CUDA graphs", "wait", "median ms", "p90 ms",
                  "in-loop ms"],
                 [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"] or "-"),
@@ -249,7 +248,6 @@ class BrtBench:
 
         from dualguard import racing
         from dualguard.reach import SolverConfig
-        from dualguard.track import load_track
 
         dev = device_description()
         settings = racing.BrtSettings(resolution=self.resolution, headings=self.headings,
@@ -271,8 +269,6 @@ class BrtBench:
             if self.json:
                 print(dumps(row), flush=True)
         if not self.json:
-            from tools.common import print_table
-
             print_table(["track", "cells", "backend", "seconds", "cold s", "converged", "horizon"],
                         [[r["track"], str(r["cells"]), r["backend"], f"{r['seconds']:.2f}",
                           f"{r['cold_seconds']:.2f}", str(r["converged"]), f"{r['horizon']:.2f}"] for r in rows])
@@ -326,12 +322,16 @@ class SimBench:
         visible = jax.devices()
         counts = self.devices or tuple(c for c in (1, 2, 4, 8) if c <= len(visible))
         runs = self._runs(cars, counts, limit, len(visible))
-        setup = racing.load_setup(self.track, racing.BrtSettings(resolution=self.resolution, headings=self.headings),
-                                  log=lambda m: print(m, file=sys.stderr))
+        track = load_track(self.track)
+        setup = None  # physics alone needs no BRT
+        if any(planner != "none" for planner, _, _ in runs):
+            setup = racing.load_setup(self.track, racing.BrtSettings(resolution=self.resolution,
+                                                                     headings=self.headings),
+                                      log=lambda m: print(m, file=sys.stderr))
         dev = device_description()
         rows = []
         for impl in self.impls:
-            env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=100),
+            env = env_lib.make_env(track, env_lib.EnvConfig(laps=100),
                                    plant_config=plant_lib.PlantConfig(impl=impl))
             plant = env.plant
             for planner, n, d in runs:
@@ -358,10 +358,11 @@ class SimBench:
                 rows.append(row)
                 if self.json:
                     print(dumps(row), flush=True)
-                else:
-                    print(f"{impl:5s} {planner:10s} cars={n:5d} devices={d}  "
-                          f"{row['car_seconds_per_second']:10.1f} car-s/s ({best:.3f} s for {self.steps} steps, "
-                          f"compile {compile_s:.1f} s)", file=sys.stderr)
+        if not self.json:
+            print_table(["impl", "planner", "cars", "devices", "car-s/s", "seconds", "steps", "compile s"],
+                        [[r["impl"], r["planner"], str(r["cars"]), str(r["devices"]),
+                          f"{r['car_seconds_per_second']:.1f}", f"{r['seconds']:.3f}", str(r["steps"]),
+                          f"{r['compile_seconds']:.1f}"] for r in rows])
         return 0
 
     def _runs(self, cars, counts, limit: int, visible: int) -> list[tuple[str, int, int]]:

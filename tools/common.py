@@ -152,7 +152,10 @@ def mean_se(values: Iterable[float]) -> tuple[float, float]:
     return statistics.fmean(v), statistics.stdev(v) / math.sqrt(len(v))
 
 
-def print_table(headers: list[str], rows: list[list[str]], stream=sys.stdout) -> None:
+def print_table(headers: list[str], rows: list[list[str]], stream=None) -> None:
+    """Prints ``rows`` under ``headers`` in aligned columns, to ``stream`` (default: the
+    ``sys.stdout`` of the moment, not of import time)."""
+    stream = stream or sys.stdout
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
     line = "  ".join(h.ljust(w) for h, w in zip(headers, widths))
     print(line, file=stream)

@@ -49,7 +49,7 @@ class NavCommand:
     value_file: pathlib.Path | None = None
     """Externally computed value grid (.npz with values, x, y, theta) to use instead of the HJ solve."""
     resolution: tuple[int, int, int] = (101, 101, 64)
-    """BRT grid nodes in x, y, theta."""
+    """BRT grid nodes (counts, not metres as elsewhere) in x, y, theta."""
     pad: float = 0.05
     """Failure-set padding for the BRT (metres), absorbing its numerical error."""
     threshold: str = "auto"

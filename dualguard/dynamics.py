@@ -45,6 +45,11 @@ def _check_interval(name: str, lo: float, hi: float) -> None:
         raise ValueError(f"{name} must satisfy finite lo <= hi, got [{lo!r}, {hi!r}]")
 
 
+def is_integer(value) -> bool:
+    """A Python or NumPy integer that is not a bool (to Python, ``True`` is the int 1)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def coerce_number_fields(obj, scalars: tuple[str, ...], vectors: dict[str, int] | None = None) -> None:
     """Stores each named field of a frozen dataclass ``obj`` as a float (``scalars``) or a
     tuple of ``n`` floats (``vectors``), so settings built from lists, ints or NumPy numbers

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dualguard.dynamics import is_integer
+
 
 @dataclasses.dataclass(frozen=True)
 class GridSpec:
@@ -45,7 +47,7 @@ class GridSpec:
                 f"GridSpec axes disagree: lo {len(self.lo)}, spacing {len(self.spacing)}, "
                 f"shape {len(self.shape)}, periodic {len(self.periodic)}"
             )
-        if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in self.shape):
+        if not all(is_integer(v) for v in self.shape):
             raise ValueError(f"GridSpec.shape must be integers, got {self.shape!r}")
         if not all(isinstance(p, (bool, np.bool_)) for p in self.periodic):
             raise ValueError(f"GridSpec.periodic must be booleans, got {self.periodic!r}")

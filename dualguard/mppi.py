@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard.dynamics import DubinsCar, KinematicBicycle, coerce_number_fields
+from dualguard.dynamics import DubinsCar, KinematicBicycle, coerce_number_fields, is_integer
 from dualguard.filters import least_restrictive, shield_repair
 from dualguard.grid import ValueGrid
 
@@ -109,11 +109,11 @@ class MPPIConfig:
                                     "shield_weight", "repair_rate"))
         for name in ("samples", "horizon", "repair_steps", "block"):
             value = getattr(self, name)
-            if isinstance(value, np.integer) and not isinstance(value, bool):
+            if is_integer(value):
                 object.__setattr__(self, name, int(value))
-        if not isinstance(self.samples, int) or isinstance(self.samples, bool) or self.samples < 1:
+        if not is_integer(self.samples) or self.samples < 1:
             raise ValueError(f"samples must be a positive integer, got {self.samples!r}")
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+        if not is_integer(self.horizon) or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
         for name in ("dt", "temperature", "penalty", "shield_weight", "repair_rate"):
             v = getattr(self, name)
@@ -129,10 +129,9 @@ class MPPIConfig:
             raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
         if not 0 < self.shield_gamma <= 1:
             raise ValueError(f"shield_gamma must be in (0, 1], got {self.shield_gamma!r}")
-        if not isinstance(self.repair_steps, int) or isinstance(self.repair_steps, bool) or self.repair_steps < 0:
+        if not is_integer(self.repair_steps) or self.repair_steps < 0:
             raise ValueError(f"repair_steps must be an integer >= 0, got {self.repair_steps!r}")
-        if self.block is not None and (not isinstance(self.block, int) or isinstance(self.block, bool) or self.block < 1
-                                       or self.block & (self.block - 1)):
+        if self.block is not None and (not is_integer(self.block) or self.block < 1 or self.block & (self.block - 1)):
             raise ValueError(f"block must be a power of two (or None for the default), got {self.block!r}")
         if self.initial_control is not None:
             lo, hi = self.model.control_bounds()

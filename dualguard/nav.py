@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dualguard import mppi, reach
-from dualguard.dynamics import DubinsCar, coerce_number_fields
+from dualguard.dynamics import DubinsCar, coerce_number_fields, is_integer
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.reach import SolverConfig
 from dualguard.tasks import NavigationTask
@@ -68,7 +68,7 @@ class NavWorld:
     def random(cls, seed: int, num_obstacles: int = 25, size: float = 10.0,
                radius_range: tuple[float, float] = (0.2, 0.9)) -> "NavWorld":
         """``num_obstacles`` discs placed uniformly in a ``size x size`` arena (deterministic per seed)."""
-        if isinstance(num_obstacles, bool) or not isinstance(num_obstacles, (int, np.integer)) or num_obstacles < 1:
+        if not is_integer(num_obstacles) or num_obstacles < 1:
             raise ValueError(f"num_obstacles must be an integer >= 1, got {num_obstacles!r}")
         rng = np.random.default_rng(seed)
         h = size / 2
@@ -127,7 +127,7 @@ def check_resolution(resolution, name: str = "resolution") -> tuple[int, int, in
     """``resolution`` as three node counts (x, y, theta), each >= 2, at most ``reach.MAX_GRID_NODES`` in all;
     ``name`` is what an error calls it."""
     res = tuple(resolution)
-    if len(res) != 3 or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2
+    if len(res) != 3 or not all(is_integer(n) and n >= 2
                                 for n in res):
         raise ValueError(f"{name} must be three node counts (x, y, theta), each >= 2, got {res}")
     total = math.prod(int(n) for n in res)

@@ -13,8 +13,8 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from dualguard.dynamics import is_integer
 from sim.plant import PlantParams
 
 _FIELDS = ("friction_scale", "mass_scale", "gain_scale", "lag_tau")
@@ -24,7 +24,7 @@ SEED_LIMIT = 2 ** 32  # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would 
 def check_seed(seed, name: str = "seed") -> int:
     """``seed`` (a Python or NumPy integer) as an int in ``[0, 2**32)``, else a ValueError
     naming ``name``."""
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < SEED_LIMIT:
+    if not is_integer(seed) or not 0 <= seed < SEED_LIMIT:
         raise ValueError(f"{name} must be an integer in [0, 2**32), got {seed!r}")
     return int(seed)
 

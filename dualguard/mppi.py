@@ -97,16 +97,9 @@ class MPPIConfig:
 
     def __post_init__(self):
         nu = self.model.nu
-        # Stored as tuples of floats so the config stays hashable (a static jit argument).
-        for name in ("noise_std", "initial_control"):
-            value = getattr(self, name)
-            if value is not None:
-                try:
-                    object.__setattr__(self, name, tuple(float(v) for v in value))
-                except (TypeError, ValueError):
-                    raise ValueError(f"{name} must be {nu} numbers, got {value!r}") from None
+        vectors = {"noise_std": nu, **({"initial_control": nu} if self.initial_control is not None else {})}
         coerce_number_fields(self, ("dt", "temperature", "filter_threshold", "penalty", "shield_gamma",
-                                    "shield_weight", "repair_rate"))
+                                    "shield_weight", "repair_rate"), vectors)
         for name in ("samples", "horizon", "repair_steps", "block"):
             value = getattr(self, name)
             if is_integer(value):

@@ -259,6 +259,8 @@ def test_bad_inputs_raise_clear_errors(problem):
         parse_controllers("dualguard, obs_penalty,dualguard")
     with pytest.raises(ValueError, match="noise_std needs 2"):
         base.with_(noise_std=(0.1,))
+    with pytest.raises(ValueError, match="noise_std must be 2 numbers, got None"):
+        base.with_(noise_std=None)
     with pytest.raises(ValueError, match="unknown cost_source"):
         base.with_(cost_source="cbf")
     with pytest.raises(ValueError, match="initial_control"):

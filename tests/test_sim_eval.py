@@ -220,7 +220,7 @@ def test_eval_refuses_a_bad_setting_before_the_brt_and_leaves_no_folder(tmp_path
     monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "new" / "ev"
     assert main(["eval", "--track", "oval", "--time-limit", "-1", "--out", str(out)]) == 2
-    assert "time_limit must be positive" in capsys.readouterr().err
+    assert "--time-limit must be positive" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # no BRT solved, no output folder made
 
 

@@ -126,7 +126,7 @@ def test_bad_too_tight_at_scale(importer):
 def test_bad_malformed(importer):
     importer(rows(circle(2.0, 20)) + "1.0,abc,0.5,0.5\n", r"in.csv:21: expected comma-separated numbers")
     importer(rows(circle(2.0, 20)) + "1.0,2.0,0.5\n", r"in.csv:21: expected 2 or 4 columns .*got 3")
-    importer("\n".join(f"{x},{y}" for x, y in circle(2.0, 20)), "no width columns; pass width=")
+    importer("\n".join(f"{x},{y}" for x, y in circle(2.0, 20)), "no width columns; pass --width")
     importer("", "no data rows")
     importer("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + "\n".join(f"{x},{y}" for x, y in circle(2, 20)),
              "TUM format needs 4 columns")
@@ -229,5 +229,5 @@ def test_nearly_repeated_first_point_is_dropped(tmp_path, eps):
 
 
 def test_clockwise_is_refused_for_csv(importer):
-    importer(rows(circle(2.0, 40)), r"in.csv: clockwise applies to mesh files only; a CSV track drives in the "
+    importer(rows(circle(2.0, 40)), r"in.csv: --clockwise applies to mesh files only; a CSV track drives in the "
              r"order of its rows", clockwise=True)

@@ -154,7 +154,7 @@ def test_mesh_spacing_zero_is_refused(tmp_path):
     path = tmp_path / "oval.stl"
     surface_mesh(load_track("oval")).export(path)
     out = tmp_path / "oval.json"
-    with pytest.raises(TrackError, match=r"oval.stl: spacing must be a positive number of metres, got 0.0"):
+    with pytest.raises(TrackError, match=r"oval.stl: --spacing must be a positive number, got 0.0"):
         run_import(TrackImport(file=path, out=out, spacing=0.0))
     with pytest.raises(TrackError, match=r"mesh: control_spacing must be a positive number of metres, got nan"):
         track_from_mesh(surface_mesh(load_track("oval")), control_spacing=float("nan"))

@@ -6,7 +6,7 @@ import dataclasses
 import math
 import pathlib
 import sys
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -14,7 +14,7 @@ import tyro
 from dualguard import racing
 from dualguard.reach import SolverConfig
 from dualguard.track import DEFAULT_TRACK, load_track
-from tools.common import bicycle_with_disturbance, check_writable, dumps, print_table
+from tools.common import CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, dumps, print_table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,15 +26,14 @@ class BrtCommand:
     with --out is the user's: another recipe's is replaced only with --rebuild, and
     anything that is not a value file never."""
 
-    name: tyro.conf.Positional[str] = DEFAULT_TRACK
+    name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="[NAME]")] = DEFAULT_TRACK
     """Registered track name or a track file."""
     resolution: float = 0.05
     """Grid spacing in x and y, metres."""
     headings: int = 64
     """Grid nodes in heading (periodic)."""
     out: pathlib.Path | None = None
-    """Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE); an
-    existing one of other settings is replaced only with --rebuild."""
+    """Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE); an existing one of other settings is replaced only with --rebuild."""
     accuracy: Literal["low", "medium", "high", "very_high"] = "medium"
     """hj_reachability scheme."""
     pad: float = 0.0
@@ -47,14 +46,15 @@ class BrtCommand:
     """Print the report as JSON."""
 
     def settings(self) -> racing.BrtSettings:
+        check_brt_grid(self.resolution, self.headings)
         if not (math.isfinite(self.pad) and self.pad >= 0):
-            raise ValueError(f"--pad must be >= 0, got {self.pad}")
+            raise CommandError(f"--pad must be >= 0, got {self.pad}")
         return racing.BrtSettings(model=bicycle_with_disturbance(self.disturbance), resolution=self.resolution,
                                   headings=self.headings, solver=SolverConfig(accuracy=self.accuracy), pad=self.pad)
 
     def run(self) -> int:
-        track = load_track(self.name)
         settings = self.settings()
+        track = load_track(self.name)
         if self.out is not None:
             check_writable(self.out)
         log = (lambda m: print(m, file=sys.stderr)) if self.json else print

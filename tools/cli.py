@@ -55,7 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     command = tyro.cli(_commands(), prog="dualguard", args=argv,
                        description="DualGuard MPPI: safe sampling-based control with HJ reachability, "
                                    "and a MuJoCo MJX racing testbed.",
-                       config=(tyro.conf.OmitSubcommandPrefixes,))
+                       # No `cmd` prefix on the options of nested commands (track new, bench planner, ...), so
+                       # tyro shows them under "options" rather than a "cmd options" box repeating the description.
+                       config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
     try:
         return int(command.run() or 0)
     except (CommandError, ValueError, OSError, RuntimeError) as err:

@@ -10,7 +10,7 @@ import platform
 import statistics
 import sys
 import tempfile
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -50,6 +50,25 @@ def check_new_file(path: pathlib.Path, force: bool) -> pathlib.Path:
     if path.is_file() and not force:
         raise CommandError(f"{path}: file exists; pass --force to overwrite")
     return check_writable(path)
+
+
+def named(err: Exception, options: Mapping[str, str], error: type[Exception] = CommandError) -> Exception:
+    """``err`` (one line) as an ``error``, with the library field name it starts with
+    (``k_c``) replaced by the command-line option that sets it (``options["k_c"]`` = ``--k-c``)."""
+    text = str(err)
+    for field, option in options.items():
+        if text.startswith(field + " "):
+            return error(option + text[len(field):])
+    return error(text)
+
+
+def check_brt_grid(resolution: float, headings: int) -> None:
+    """A CommandError naming --resolution or --headings unless they make a BRT grid
+    (:func:`dualguard.racing.brt_grid`'s rules), before any track or BRT work."""
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise CommandError(f"--resolution must be a positive number of metres, got {resolution!r}")
+    if headings < 4:
+        raise CommandError(f"--headings must be an integer >= 4, got {headings!r}")
 
 
 def parse_threshold(text: str) -> float | None:

@@ -10,8 +10,13 @@ import sys
 from dualguard import controllers, racing
 from dualguard.track import track_names
 from sim import evaluate, randomize, report
-from tools.common import (CommandError, bicycle_with_disturbance, check_writable, device_description, parse_threshold,
-                          size_xla_cpu_pool, versions)
+from tools.common import (CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, device_description,
+                          named, parse_threshold, size_xla_cpu_pool, versions)
+
+# Library field names as the settings' errors name them, and the options that set them.
+OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
+                "seed": "--seed", "k_c": "--k-c", "time_limit": "--time-limit", "obs_noise": "--obs-noise",
+                "friction_scale": "--friction", "mass_scale": "--mass", "gain_scale": "--gain", "lag_tau": "--lag"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,8 +29,7 @@ class EvalCommand:
     track: str = "rc_lab"
     """Registered track name or a track file."""
     controllers: str = "all"
-    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf,
-    brt_penalty_lrf, shield_mppi, dualguard."""
+    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf, brt_penalty_lrf, shield_mppi, dualguard."""
     episodes: int = 1
     """Episodes per controller (episode i of every controller shares its random stream)."""
     laps: int = 3
@@ -55,25 +59,38 @@ class EvalCommand:
     time_limit: float | None = None
     """Seconds per episode (default 30 s per lap)."""
     backend: str = "auto"
-    """Rollout backend: auto (Pallas on a GPU, scan on a CPU), scan, pallas (GPU only) or
-    pallas_interpret (the Pallas kernel interpreted on any device; slow, for checks)."""
+    """Rollout backend: auto (Pallas on a GPU, scan on a CPU), scan, pallas (GPU only) or pallas_interpret (the Pallas kernel interpreted on any device; slow, for checks)."""
     resolution: float = 0.05
     """BRT grid spacing in x and y (metres)."""
     headings: int = 64
     """BRT grid nodes in heading."""
     disturbance: tuple[float, float] = (0.1, 0.1)
-    """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model
-    (the summary says where the MJX car's measured mismatch exceeds it)."""
+    """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model (the summary says where the MJX car's measured mismatch exceeds it)."""
     distributed: bool = False
-    """Join a multi-host JAX job first (jax.distributed.initialize, configured by its
-    environment variables); the episodes are then sharded over every host's devices."""
+    """Join a multi-host JAX job first (jax.distributed.initialize, configured by its environment variables); the episodes are then sharded over every host's devices."""
     force: bool = False
-    """Write into an --out folder that already holds files: an earlier run's results there
-    are replaced, other files are kept (without it such a folder is refused before the run)."""
+    """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
-    """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default),
-    the process keeping all its cores. On the 2-core CPU one thread gives the lower
-    CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
+    """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default), the process keeping all its cores. On the 2-core CPU one thread gives the lower CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
+
+    def config(self) -> evaluate.EvalConfig:
+        """The evaluation these options describe; a bad option is a CommandError naming it."""
+        try:
+            names = controllers.parse_controllers(self.controllers)
+        except ValueError as err:
+            raise CommandError(f"--controllers: {err}") from None
+        check_brt_grid(self.resolution, self.headings)
+        try:
+            return evaluate.EvalConfig(
+                track=self.track, controllers=names, episodes=self.episodes, laps=self.laps, samples=self.samples,
+                horizon=self.horizon, seed=self.seed, k_c=self.k_c, threshold=parse_threshold(self.threshold),
+                obs_noise=self.obs_noise, time_limit=self.time_limit, backend=self.backend,
+                brt=racing.BrtSettings(model=bicycle_with_disturbance(self.disturbance), resolution=self.resolution,
+                                       headings=self.headings),
+                randomization=randomize.RandomizationConfig(friction_scale=self.friction, mass_scale=self.mass,
+                                                            gain_scale=self.gain, lag_tau=self.lag))
+        except ValueError as err:
+            raise named(err, OPTION_NAMES) from None
 
     def run(self) -> int:
         if self.distributed:
@@ -82,15 +99,7 @@ class EvalCommand:
             jax.distributed.initialize()
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
-        names = controllers.parse_controllers(self.controllers)
-        cfg = evaluate.EvalConfig(
-            track=self.track, controllers=names, episodes=self.episodes, laps=self.laps, samples=self.samples,
-            horizon=self.horizon, seed=self.seed, k_c=self.k_c, threshold=parse_threshold(self.threshold),
-            obs_noise=self.obs_noise, time_limit=self.time_limit, backend=self.backend,
-            brt=racing.BrtSettings(model=bicycle_with_disturbance(self.disturbance), resolution=self.resolution,
-                                   headings=self.headings),
-            randomization=randomize.RandomizationConfig(friction_scale=self.friction, mass_scale=self.mass,
-                                                        gain_scale=self.gain, lag_tau=self.lag))
+        cfg = self.config()
         out = self.out or pathlib.Path("results") / (
             f"eval-{pathlib.Path(self.track).stem}-{self.seed}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
         check_output_folder(out, self.force)

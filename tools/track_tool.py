@@ -12,10 +12,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
-from typing import Callable, Literal
+from typing import Annotated, Callable, Literal
 
 import numpy as np
 import tyro
+from tyro.constructors import PrimitiveConstructorSpec
 
 from dualguard.track import (
     DEFAULT_TRACK,
@@ -31,26 +32,64 @@ from dualguard.track import (
     surface_mesh,
     tracks_dir,
 )
-from dualguard.files import atomic_write_bytes
+from dualguard.files import atomic_write_many
+from dualguard.track.geometry import check_track_name
 from dualguard.track.io import MESH_SUFFIXES
 from tools.common import CommandError, check_writable
 
 BrtSlicesFn = Callable[[Track], dict]
 # Most nodes `track show` rasterises for the failure set (a few hundred MB of work arrays).
 MAX_RASTER_NODES = 16_000_000
+# The library's words for its keyword arguments in the errors the commands pass on, and the options' words.
+OPTION_PHRASES = {
+    "pass width= (total track width in metres)": "pass --width (total track width in metres)",
+    "use a larger spacing": "use a larger --spacing",
+    "Widen size or length_range, or narrow width_range":
+        "Widen --size-x/--size-y or --length-min/--length-max, or narrow --width-min/--width-max",
+}
 
 
-def _check_target(out: pathlib.Path, force: bool) -> pathlib.Path:
-    """Refuses to overwrite a shipped track, or any file without ``force``; returns ``out``."""
+def _parse_float_or_none(args: list[str]) -> float | None:
+    text = args[0]
+    return None if text.strip().lower() == "none" else float(text)
+
+
+# A float option that also takes `none` (any case), as its help says.
+FloatOrNone = Annotated[float | None, PrimitiveConstructorSpec(
+    nargs=1, metavar="FLOAT|none", instance_from_str=_parse_float_or_none,
+    is_instance=lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)),
+    str_from_instance=lambda v: ["none" if v is None else str(v)])]
+TrackName = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="[NAME]")]
+
+
+def _in_option_words(err: TrackError) -> TrackError:
+    """``err`` with the library's keyword arguments named as the command's options."""
+    text = str(err)
+    for phrase, option in OPTION_PHRASES.items():
+        text = text.replace(phrase, option)
+    return TrackError(text, xy=err.xy) if text != str(err) else err
+
+
+def _check_positive(**options: float | None) -> None:
+    """A TrackError naming the option (``width_min`` -> ``--width-min``) that is given and not a positive number."""
+    for field, value in options.items():
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise TrackError(f"--{field.replace('_', '-')} must be a positive number, got {value!r}")
+
+
+def _check_target(out: pathlib.Path, force: bool, track_file: bool = False) -> pathlib.Path:
+    """Refuses to overwrite a shipped track, or any file without ``force``, and with
+    ``track_file`` a name :func:`save_track` cannot write; returns ``out``."""
     given = pathlib.Path(out)
+    if track_file and given.suffix.lower() not in (".json", ".csv"):
+        raise TrackError(f"{given}: cannot save a track as {given.suffix or 'a file without suffix'}; "
+                         f"use .json or .csv")
     out = given.resolve()
     if out.parent == tracks_dir().resolve() and out.exists():
         raise TrackError(f"{out}: refusing to overwrite a shipped track; write elsewhere")
     if out.exists() and not force:
         raise TrackError(f"{out}: file exists; pass --force to overwrite")
-    if not out.parent.is_dir():
-        raise TrackError(f"{out.parent}: no such directory")
-    return check_writable(given)
+    return check_writable(given)  # missing folders are made when the file is written
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,10 +123,25 @@ class TrackNew:
 
 def run_new(cfg: TrackNew) -> int:
     """Generates, writes and summarises a track; returns 0."""
-    out = _check_target(cfg.out, cfg.force)
-    track = generate_track(cfg.seed, size=(cfg.size_x, cfg.size_y), width_range=(cfg.width_min, cfg.width_max),
-                           length_range=(cfg.length_min, cfg.length_max), name=cfg.name)
-    save_track(track, out)
+    _check_positive(width_min=cfg.width_min, width_max=cfg.width_max, length_min=cfg.length_min,
+                    length_max=cfg.length_max, size_x=cfg.size_x, size_y=cfg.size_y)
+    if cfg.seed < 0:
+        raise TrackError(f"--seed must be >= 0, got {cfg.seed}")
+    for what, least, most in (("width", cfg.width_min, cfg.width_max), ("length", cfg.length_min, cfg.length_max)):
+        if least > most:
+            raise TrackError(f"--{what}-min {least:g} is more than --{what}-max {most:g}")
+    if min(cfg.size_x, cfg.size_y) <= cfg.width_max:
+        raise TrackError(f"--size-x and --size-y must exceed --width-max {cfg.width_max:g}, got "
+                         f"{cfg.size_x:g} x {cfg.size_y:g}")
+    if cfg.name is not None:
+        check_track_name(cfg.name, "--name")
+    out = _check_target(cfg.out, cfg.force, track_file=True)
+    try:
+        track = generate_track(cfg.seed, size=(cfg.size_x, cfg.size_y), width_range=(cfg.width_min, cfg.width_max),
+                               length_range=(cfg.length_min, cfg.length_max), name=cfg.name)
+    except TrackError as err:
+        raise _in_option_words(err) from None
+    save_track(track, out, parents=True)
     print(f"wrote {out}: {track.summary()}")
     return 0
 
@@ -96,7 +150,7 @@ def run_new(cfg: TrackNew) -> int:
 class TrackImport:
     """Import a track from a CSV (TUM racetrack-database or x,y) or a surface mesh."""
 
-    file: tyro.conf.Positional[pathlib.Path]
+    file: Annotated[pathlib.Path, tyro.conf.Positional, tyro.conf.arg(metavar="FILE")]
     """Input: .csv, or a mesh of the drivable surface (.stl, .obj, .ply, ...)."""
     out: pathlib.Path | None = None
     """Output JSON file; default <stem>.json in the current directory."""
@@ -108,7 +162,7 @@ class TrackImport:
     """Track name; default the file stem."""
     format: Literal["auto", "tum", "xy"] = "auto"
     """CSV layout: tum (x_m,y_m,w_tr_right_m,w_tr_left_m), xy (x,y[,w_left,w_right]) or auto."""
-    spacing: float | None = 0.05
+    spacing: FloatOrNone = 0.05
     """Resample the centre line at this spacing (metres); none keeps the CSV points (a mesh then gets 0.05)."""
     clockwise: bool = False
     """Mesh only: drive clockwise (counter-clockwise puts the infield on the left); a CSV drives in its row order."""
@@ -122,32 +176,44 @@ class TrackImport:
 def run_import(cfg: TrackImport) -> int:
     """Imports, validates, writes and summarises a track; nothing is written on failure."""
     src = pathlib.Path(cfg.file)
-    out = _check_target(cfg.out or pathlib.Path(f"{src.stem}.json"), cfg.force)
+    try:
+        _check_positive(scale=cfg.scale, width=cfg.width, spacing=cfg.spacing)
+    except TrackError as err:
+        raise TrackError(f"{src}: {err}") from None
+    if cfg.name is not None:
+        check_track_name(cfg.name, "--name")
+    out = _check_target(cfg.out or pathlib.Path(f"{src.stem}.json"), cfg.force, track_file=True)
     if src.suffix.lower() in MESH_SUFFIXES:
-        if cfg.scale != 1.0 or cfg.width is not None or cfg.format != "auto":
-            raise TrackError(f"{src}: scale, width and format apply to CSV files only")
+        given = [option for option, used in (("--scale", cfg.scale != 1.0), ("--width", cfg.width is not None),
+                                             ("--format", cfg.format != "auto")) if used]
+        if given:
+            named = given[0] if len(given) == 1 else f"{', '.join(given[:-1])} and {given[-1]}"
+            raise TrackError(f"{src}: {named} appl{'ies' if len(given) == 1 else 'y'} to CSV files only")
         spacing = 0.05 if cfg.spacing is None else cfg.spacing
-        track = load_file(src, name=cfg.name, clockwise=cfg.clockwise, spacing=spacing)
+        load = dict(name=cfg.name, clockwise=cfg.clockwise, spacing=spacing)
     elif src.suffix.lower() == ".csv":
         if cfg.clockwise:
-            raise TrackError(f"{src}: clockwise applies to mesh files only; a CSV track drives in the order of "
+            raise TrackError(f"{src}: --clockwise applies to mesh files only; a CSV track drives in the order of "
                              f"its rows (reverse them to drive the other way)")
-        track = load_file(src, format=cfg.format, scale=cfg.scale, width=cfg.width, name=cfg.name,
-                          spacing=cfg.spacing)
+        load = dict(format=cfg.format, scale=cfg.scale, width=cfg.width, name=cfg.name, spacing=cfg.spacing)
     else:
         raise TrackError(f"{src}: cannot import {src.suffix or 'a file without suffix'}; use .csv or "
                          f"one of {', '.join(MESH_SUFFIXES)}")
-    save_track(track, out)
+    try:
+        track = load_file(src, **load)
+    except TrackError as err:
+        raise _in_option_words(err) from None
+    save_track(track, out, parents=True)
     print(f"wrote {out}: {track.summary()}")
     return 0
 
 
 @dataclasses.dataclass(frozen=True)
 class TrackShow:
-    """Draw a track, its failure set and its BRT's zero level at several headings as one picture
-    (the BRT is built and cached first if needed)."""
+    """Draw a track, its failure set and its BRT's zero level at several headings as one
+    picture; the BRT is built and cached first if needed."""
 
-    name: tyro.conf.Positional[str] = DEFAULT_TRACK
+    name: TrackName = DEFAULT_TRACK
     """Registered track name or a track file."""
     out: pathlib.Path = pathlib.Path("track.png")
     """Output image (.png, .pdf or .svg); replaced if it exists."""
@@ -206,10 +272,10 @@ def run_show(cfg: TrackShow, *, brt_slices_fn: BrtSlicesFn | None = None) -> int
 class TrackExport:
     """Write the surface and boundary-wall meshes of a track (for MJCF or a viewer)."""
 
-    name: tyro.conf.Positional[str] = DEFAULT_TRACK
+    name: TrackName = DEFAULT_TRACK
     """Registered track name or a track file."""
     out_dir: pathlib.Path = pathlib.Path(".")
-    """Directory for <name>_surface, <name>_wall_left and <name>_wall_right."""
+    """Directory for <name>_surface, <name>_wall_left and <name>_wall_right (made if missing)."""
     format: Literal["stl", "obj"] = "stl"
     """Mesh file format."""
     force: bool = False
@@ -226,9 +292,8 @@ def run_export(cfg: TrackExport) -> int:
     meshes = {"surface": surface_mesh(track), "wall_left": left, "wall_right": right}
     paths = {k: _check_target(pathlib.Path(cfg.out_dir) / f"{track.name}_{k}.{cfg.format}", cfg.force)
              for k in meshes}
-    for k, mesh in meshes.items():
-        data = mesh.export(file_type=cfg.format)
-        atomic_write_bytes(paths[k], data if isinstance(data, bytes) else data.encode("utf-8"))
+    data = {paths[k]: mesh.export(file_type=cfg.format) for k, mesh in meshes.items()}
+    atomic_write_many({p: d if isinstance(d, bytes) else d.encode("utf-8") for p, d in data.items()}, parents=True)
     print(f"wrote {', '.join(str(p) for p in paths.values())}: {track.summary()}")
     return 0
 

@@ -9,7 +9,7 @@ import pathlib
 import sys
 import time
 
-from tools.common import CommandError, parse_threshold
+from tools.common import CommandError, named, parse_threshold
 
 # Settings' field names as their errors name them, and the options that set them.
 OPTION_NAMES = {"samples": "--samples", "horizon": "--horizon", "temperature": "--temperature", "k_c": "--k-c",
@@ -137,7 +137,7 @@ class ViewCommand:
                 temperature=self.temperature, k_c=self.k_c, threshold=0.0 if threshold is None else threshold)
             draw = render.DrawSettings(max_drawn=self.draw_rollouts, max_fps=self.max_fps)
         except ValueError as err:
-            raise _named(err) from None
+            raise named(err, OPTION_NAMES) from None
         return settings, draw
 
     def _check_rates(self) -> None:
@@ -156,15 +156,6 @@ class ViewCommand:
 
 
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(ViewCommand)}
-
-
-def _named(err: ValueError) -> CommandError:
-    """``err`` (one line) with the settings field it starts with replaced by its option."""
-    text = str(err)
-    for field, option in OPTION_NAMES.items():
-        if text.startswith(field + " "):
-            return CommandError(option + text[len(field):])
-    return CommandError(text)
 
 
 def _serve(stop) -> int:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from dualguard.track.geometry import (DEFAULT_MARGIN, MIN_POINTS, Track, TrackError, check_drivable,
-                                      vertex_frames)
+                                      check_track_name, vertex_frames)
 
 DEFAULT_SPACING = 0.05
 # Most points a resampled centre line may have (a 20 km loop at 10 cm).
@@ -223,6 +223,7 @@ def generate_track(seed: int, *, size: tuple[float, float] = (8.0, 6.0),
                          f"length_max and 2 <= num_lobes; got size {size}, width_range {width_range}, "
                          f"length_range {length_range}, num_lobes {num_lobes}")
     name = name or f"gen_{seed}"
+    check_track_name(name, f"generate_track(seed={seed})")  # before any candidate is drawn
     rng = np.random.default_rng(seed)
     last = "no candidate drawn"
     for _ in range(max_attempts):

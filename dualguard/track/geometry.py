@@ -49,6 +49,13 @@ class TrackError(ValueError):
         self.xy = xy
 
 
+def check_track_name(name: str, source: str) -> None:
+    """A :class:`TrackError` starting with ``source`` unless ``name`` can name a track (and its files)."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise TrackError(f"{source}: the track name must be letters, digits, '_', '-' or '.', not starting "
+                         f"with '.' (it names files), got {name!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class CarEnvelope:
     """The parts of the car that decide whether a corner is drivable.
@@ -333,9 +340,7 @@ class Track:
 
     def __post_init__(self):
         src = self.source or f"track {self.name!r}"
-        if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
-            raise TrackError(f"{src}: the track name must be letters, digits, '_', '-' or '.', not starting "
-                             f"with '.' (it names files), got {self.name!r}")
+        check_track_name(self.name, src)
         try:
             c = np.array(self.centerline, dtype=np.float64)
             wl = np.array(self.width_left, dtype=np.float64)

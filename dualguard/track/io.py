@@ -235,10 +235,12 @@ def write_csv_text(track: Track) -> str:
     return "\n".join(rows) + "\n"
 
 
-def save_track(track: Track, path: str | os.PathLike) -> pathlib.Path:
+def save_track(track: Track, path: str | os.PathLike, *, parents: bool = False) -> pathlib.Path:
     """Writes ``track`` atomically as JSON (``.json``) or plain CSV (``.csv``).
 
     Floats are written with full precision, so reading back gives the same fingerprint.
+    With ``parents``, missing folders are created (else a missing folder is a
+    FileNotFoundError).
     """
     path = pathlib.Path(path)
     if path.suffix.lower() == ".json":
@@ -248,7 +250,7 @@ def save_track(track: Track, path: str | os.PathLike) -> pathlib.Path:
     else:
         raise TrackError(f"{path}: cannot save a track as {path.suffix or 'a file without suffix'}; "
                          f"use .json or .csv")
-    atomic_write_bytes(path, text.encode("utf-8"))
+    atomic_write_bytes(path, text.encode("utf-8"), parents=parents)
     return path
 
 

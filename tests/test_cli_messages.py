@@ -11,7 +11,7 @@ import pytest
 
 from dualguard.track import load_track
 from dualguard.track.mesh import surface_mesh
-from tools import brt_tool, eval_tool, track_tool
+from tools import bench_tool, brt_tool, eval_tool, nav_tool, track_tool, view_tool
 from tools.cli import main
 
 
@@ -195,7 +195,9 @@ def test_help_phrases_are_not_broken_across_lines(capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("cls", [eval_tool.EvalCommand, brt_tool.BrtCommand, track_tool.TrackNew,
-                                 track_tool.TrackImport, track_tool.TrackShow, track_tool.TrackExport])
+                                 track_tool.TrackImport, track_tool.TrackShow, track_tool.TrackExport,
+                                 bench_tool.PlannerBench, bench_tool.BrtBench, bench_tool.SimBench,
+                                 nav_tool.NavCommand, view_tool.ViewCommand])
 def test_docstrings_render_as_whole_sentences(cls):
     """tyro keeps a field docstring's line breaks, and a class docstring's before a line that
     does not start with a letter: field docstrings are one line, class docstring lines start
@@ -212,3 +214,12 @@ def test_docstrings_render_as_whole_sentences(cls):
 def test_eval_options_that_pass_through_keep_their_values():
     cfg = eval_tool.EvalCommand(track="oval", episodes=2, k_c=0.25, time_limit=9.0, friction=(0.8, 1.2)).config()
     assert (cfg.episodes, cfg.k_c, cfg.time_limit, cfg.randomization.friction_scale) == (2, 0.25, 9.0, (0.8, 1.2))
+
+
+@pytest.mark.parametrize("argv", [["eval"], ["brt"], ["nav"], ["view"], ["track", "new"], ["track", "import"],
+                                  ["track", "show"], ["track", "export"], ["bench", "planner"], ["bench", "brt"],
+                                  ["bench", "sim"]])
+def test_every_default_is_shown(capsys, monkeypatch, argv):
+    """An option whose default is worked out at run time says what it is, not '(default: )'."""
+    shown = _help(capsys, monkeypatch, argv)
+    assert "(default: )" not in shown and "(default: )" not in shown.replace("\n", " ")

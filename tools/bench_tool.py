@@ -19,10 +19,10 @@ from tools.common import CommandError, device_description, dumps, pin_cores, pri
 
 @dataclasses.dataclass(frozen=True)
 class PlannerBench:
-    """Planner latency per control step, measured after compilation, for every
-    (controller, K, H, backend, block). The controllers (and blocks) of one
-    (K, H, backend) are timed in turn, call by call, so their ratios hold on a machine
-    whose speed drifts. Prints one JSON object per line with --json."""
+    """Planner latency per control step, measured after compilation, for every controller,
+    K, H, backend and block. The controllers (and blocks) of one K, H and backend are timed
+    in turn, call by call, so their ratios hold on a machine whose speed drifts. Prints one
+    JSON object per line with --json."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
@@ -36,44 +36,28 @@ class PlannerBench:
     """K values."""
     horizons: tuple[int, ...] = (50, 100)
     """H values."""
-    backends: tuple[str, ...] = ()
-    """Rollout backends to compare (default: scan, plus pallas on a GPU)."""
-    blocks: tuple[int, ...] = ()
-    """Samples per Pallas program to compare on the pallas backends (default: the
-    planner's own: 16 for DualGuard, whose sample filter reads the value grid every step,
-    32 for the others); the scan backend has no programs (its rows say block null)."""
+    backends: Annotated[tuple[str, ...], tyro.conf.arg(help_behavior_hint="(default: scan, plus pallas on a GPU)")] = ()
+    """Rollout backends to compare."""
+    blocks: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the planner's own)")] = ()
+    """Samples per Pallas program to compare on the pallas backends (the planner's own is 16 for DualGuard, whose sample filter reads the value grid every step, 32 for the others); the scan backend has no programs (its rows say block null)."""
     repeats: int = 50
-    """Timed calls per configuration (after two warm-up calls), interleaved across
-    controllers, each from the planner state the previous call returned, as a controller
-    calls it."""
+    """Timed calls per configuration (after two warm-up calls), interleaved across controllers, each from the planner state the previous call returned, as a controller calls it."""
     compare_graphs: bool = False
-    """Also time each per-call plan compiled with XLA's default options, which on a GPU run
-    the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say
-    which in `cuda_graphs`."""
+    """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
-    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u'
-    (until the control is), 'host' (until the control is copied to host memory, as a
-    controller that sends it to a car must), 'pinned' (the plan returns the control in
-    pinned host memory, `mppi.jit_plan(config, control_to_host=True)`, and NumPy reads
-    it). Several give one row each (`wait`)."""
+    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `mppi.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
     record: bool = False
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
-    """Also time this many planner steps chained inside one jitted loop, as in the closed
-    loop (no host dispatch per step); reported per step as device_ms (0: skip this)."""
+    """Also time this many planner steps chained inside one jitted loop, as in the closed loop (no host dispatch per step); reported per step as device_ms (0: skip this)."""
     resolution: float = 0.05
     """BRT grid spacing for --task race (metres)."""
     headings: int = 64
     """BRT headings for --task race."""
     cpu_cores: int = 0
-    """Pin the process to this many CPU cores (0: all). XLA sizes its CPU thread pool from
-    the cores it may use; at K = 1000 one thread beats two on a 2-core machine, as a
-    planner pinned to a core of a robot's computer would run."""
+    """Pin the process to this many CPU cores (0: all). XLA sizes its CPU thread pool from the cores it may use; at K = 1000 one thread beats two on a 2-core machine, as a planner pinned to a core of a robot's computer would run."""
     xla_cpu_threads: int = 0
-    """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default)
-    without pinning the process: on the 2-core CPU one thread plans as fast or faster up
-    to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in
-    `xla_cpu_threads`."""
+    """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
 
     def run(self) -> int:
         _at_least("--samples", self.samples)
@@ -223,8 +207,8 @@ def _print_planner(rows):
 @dataclasses.dataclass(frozen=True)
 class BrtBench:
     """Wall time of a track's BRT from scratch (failure set and the time-converged solve;
-    no cache): `seconds` once compiled (the best of the repeats after the first),
-    `cold_seconds` for the first solve in the process (compilation included)."""
+    no cache): seconds once compiled (the best of the repeats after the first), and
+    cold_seconds for the first solve in the process (compilation included)."""
 
     json: bool = False
     """Print one JSON object per track (else a table)."""
@@ -237,8 +221,7 @@ class BrtBench:
     accuracy: Literal["low", "medium", "high", "very_high"] = "medium"
     """hj_reachability scheme."""
     repeats: int = 2
-    """Solves per track, at least 2: the first is cold (includes compilation, reported as
-    cold_seconds); seconds is the fastest of the others."""
+    """Solves per track, at least 2: the first is cold (includes compilation, reported as cold_seconds); seconds is the fastest of the others."""
 
     def run(self) -> int:
         import time
@@ -279,12 +262,12 @@ class BrtBench:
 class SimBench:
     """Closed-loop throughput in simulated car-seconds per wall-second, with and without
     the planner, for several numbers of parallel cars (MJX physics at 4 ms, 5 substeps per
-    50 Hz control step). Without the planner the cars get a constant command."""
+    control step at 50 Hz). Without the planner the cars get a constant command."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
-    cars: tuple[int, ...] = ()
-    """Batch sizes (default 1, 64, 1024, plus 8192 on a GPU)."""
+    cars: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: 1 64 1024, plus 8192 on a GPU)")] = ()
+    """Batch sizes."""
     planners: tuple[str, ...] = ("none", "dualguard")
     """'none' (physics only) and/or controller names."""
     planner_cars_max: int = 0
@@ -299,10 +282,8 @@ class SimBench:
     """Timed runs per configuration (after a compile run); the best is reported."""
     impls: tuple[str, ...] = ("jax",)
     """MJX implementations to compare (jax; warp is refused by the batched environment, see docs/benchmarks.md)."""
-    devices: tuple[int, ...] = ()
-    """Device counts to spread the batch over (default: 1, 2, 4, 8 up to the visible
-    devices); each run shards the cars with a NamedSharding on the batch axis. A batch
-    runs only on the counts that divide it (the command refuses when none does)."""
+    devices: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: 1 2 4 8 up to the visible devices)")] = ()
+    """Device counts to spread the batch over; each run shards the cars with a NamedSharding on the batch axis. A batch runs only on the counts that divide it (the command refuses when none does)."""
     track: str = "rc_lab"
     """Track."""
     resolution: float = 0.05
@@ -422,7 +403,7 @@ def _physics_loop(env, keys, steps: int, devices):
 
 @dataclasses.dataclass(frozen=True)
 class BenchCommand:
-    """Benchmarks that print JSON: planner latency, BRT solve time, closed-loop throughput."""
+    """Benchmarks, as a table or as JSON lines (--json): planner latency, BRT solve time, closed-loop throughput."""
 
     cmd: tyro.conf.OmitSubcommandPrefixes[Union[
         Annotated[PlannerBench, tyro.conf.subcommand("planner")],

@@ -37,13 +37,11 @@ class NavCommand:
     seed: int = 0
     """Seed for the obstacle field, the episodes and the planner noise."""
     controllers: str = "all"
-    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf,
-    brt_penalty_lrf, shield_mppi, dualguard."""
+    """'all' or a comma-separated list of obs_penalty, brt_penalty, obs_penalty_lrf, brt_penalty_lrf, shield_mppi, dualguard."""
     steps: int = 1000
     """Time limit per episode, in control steps (50 Hz)."""
     obstacles: pathlib.Path | None = None
-    """JSON obstacle list ({"x": [...], "y": [...], "r": [...]} or {"obstacles": [[x, y, r], ...]});
-    default: a random field from --seed."""
+    """JSON obstacle list ({"x": [...], "y": [...], "r": [...]} or {"obstacles": [[x, y, r], ...]}); default: a random field from --seed."""
     num_obstacles: int = 25
     """Obstacles in the random field."""
     value_file: pathlib.Path | None = None

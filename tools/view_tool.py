@@ -22,8 +22,8 @@ class ViewCommand:
     """Watch one car drive live in the browser (viser): the MJX car, the K sampled
     rollouts coloured by cost with filtered steps highlighted, the chosen plan, the path,
     the BRT zero level and failure set at the car's heading; switch controller, K, H,
-    lambda and cost weights, pause, step, reset. With --replay DIR: play a
-    `dualguard eval` output; add --export FILE.html for a self-contained offline page."""
+    lambda and cost weights, pause, step, reset. With --replay DIR: play the output of
+    a `dualguard eval` run; add --export FILE.html for a self-contained offline page."""
 
     track: str = "rc_lab"
     """Registered track name or a track file."""

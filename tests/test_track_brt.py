@@ -241,3 +241,18 @@ def test_equal_settings_given_as_ints_share_one_fingerprint():
     assert racing.fingerprint_of(track, given) == racing.fingerprint_of(track, COARSE)
     with pytest.raises(ValueError, match="pad must be a number, got 'none'"):
         racing.BrtSettings(pad="none")
+
+
+def test_brt_slices_are_labelled_with_the_headings_asked_for(tmp_path, monkeypatch):
+    """The BRT's headings run over [-180, 180): a slice asked for at 270 deg is the grid's
+    -90 deg one, and is labelled 270, as asked."""
+    from tools.brt_tool import brt_slices
+
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
+    slices = brt_slices(load_track("oval"), (0.0, 90.0, 180.0, 270.0, -45.0), COARSE, log=lambda m: None)
+    assert list(slices) == ["heading 0 deg", "heading 90 deg", "heading 180 deg", "heading 270 deg",
+                            "heading -45 deg"]
+    spec_theta = racing.brt_grid(load_track("oval"), COARSE.resolution, COARSE.headings).coordinates(2)
+    grid = racing.track_brt(load_track("oval"), COARSE, log=lambda m: None).grid.values()
+    k = int(np.argmin(np.abs(spec_theta - (-math.pi / 2))))
+    np.testing.assert_array_equal(slices["heading 270 deg"][2], grid[:, :, k])

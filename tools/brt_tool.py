@@ -83,8 +83,9 @@ def brt_slices(track, headings_deg=(0.0, 90.0, 180.0, 270.0), settings: racing.B
     thetas = spec.coordinates(2)
     out = {}
     for deg in headings_deg:
-        target = math.atan2(math.sin(math.radians(deg)), math.cos(math.radians(deg)))
-        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (thetas - target))))))
-        out[f"V = 0, heading {math.degrees(thetas[k]):.0f} deg"] = (spec.coordinates(0), spec.coordinates(1),
+        offsets = np.angle(np.exp(1j * (thetas - math.radians(deg))))
+        k = int(np.argmin(np.abs(offsets)))
+        # The grid heading, said near the one asked for (270, not -90).
+        out[f"heading {deg + math.degrees(offsets[k]):.0f} deg"] = (spec.coordinates(0), spec.coordinates(1),
                                                                     values[:, :, k])
     return out

@@ -79,7 +79,8 @@ def plot_track(track: Track, ax: Axes | None = None, *, failure_mask: Slice | No
                    linewidths=1.5, zorder=6)
         handles.append(Line2D([], [], color=color, lw=1.5, label=f"BRT zero level, {label}"))
     if handles:
-        ax.legend(handles=handles, loc="upper right", fontsize="small")
+        # Beside the axes, where it cannot hide a part of the track.
+        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small")
     lo, hi = track.bounds
     pad = 0.3
     ax.set_xlim(lo[0] - pad, hi[0] + pad)

@@ -103,7 +103,7 @@ def canonical_json(obj) -> str:
         if isinstance(v, (list, tuple)):
             return [norm(x) for x in v]
         if isinstance(v, (np.floating, float)):
-            return float(f"{float(v):.12g}")
+            return float(f"{float(v):.12g}") + 0.0  # -0.0 is the setting 0.0: one fingerprint
         if isinstance(v, np.integer):
             return int(v)
         if isinstance(v, np.bool_):

@@ -112,6 +112,9 @@ class MPPIConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
+        if self.temperature < np.finfo(np.float32).tiny:  # 0 in float32: every weight 0/0
+            raise ValueError(f"temperature must be at least {np.finfo(np.float32).tiny:.3g} (the smallest normal "
+                             f"float32), got {self.temperature!r}")
         if not math.isfinite(self.filter_threshold):
             raise ValueError(f"filter_threshold must be finite, got {self.filter_threshold!r}")
         if len(self.noise_std) != nu or not all(math.isfinite(s) and s >= 0 for s in self.noise_std):

@@ -213,8 +213,13 @@ def rebuild_hint(track: Track, settings: BrtSettings) -> str:
     elif track.name not in track_names():
         where = shlex.quote(track.name)
     dx, dy = settings.model.disturbance_max
-    return (f"dualguard brt {where} --resolution {settings.resolution} --headings {settings.headings}"
+    hint = (f"dualguard brt {where} --resolution {settings.resolution} --headings {settings.headings}"
             f" --disturbance {dx:g} {dy:g}")
+    if settings.solver.accuracy != SolverConfig().accuracy:
+        hint += f" --accuracy {settings.solver.accuracy}"
+    if settings.pad:
+        hint += f" --pad {settings.pad!r}"
+    return hint
 
 
 def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib.Path | None = None,

@@ -41,12 +41,14 @@ class SolverConfig:
         tolerance: converged once ``max |V(t - chunk) - V(t)| < tolerance`` (value units,
             metres) over the watched nodes (outside the failure set with ``|V| < band``)
             and no node changed sign over the chunk.
-        band: value band around the zero level watched for convergence (metres). Values
+        band: value band around the zero level watched for convergence (metres; every node
+            outside the failure set in a chunk where none lies in the band). Values
             further from the zero level keep creeping down after it settles; on rc_lab a
             band of 0.15 or 0.3 did not converge within 15 s, while V where the filter
             acts (up to 0.124) moved by at most 0.02 between the 2 s and the 15 s solve
             (docs/benchmarks.md, "BRT").
-        max_horizon: give up (converged = False) after this many seconds.
+        max_horizon: give up (converged = False) after this many seconds, rounded up to
+            whole chunks (a shorter last chunk would change less and look converged).
         cfl: CFL number of the explicit time integration.
     """
 
@@ -171,6 +173,10 @@ def solve_brt(model, spec: GridSpec, failure: np.ndarray, config: SolverConfig =
     def advance(grid, t, values):
         new = hj.step(settings, dynamics, grid, t, values, t - config.time_chunk, progress_bar=False)
         watched = outside_failure & (jnp.maximum(jnp.abs(new), jnp.abs(values)) < config.band)
+        # With no node in the band (a grid coarser than the band, or a first short chunk),
+        # the change is judged over every node outside the failure set: a max over no node
+        # would read 0 and stop the solve before it started.
+        watched = jnp.where(jnp.any(watched), watched, outside_failure)
         flips = jnp.sum(outside_failure & ((new > 0) != (values > 0)))
         return new, jnp.max(jnp.where(watched, jnp.abs(new - values), 0.0)), flips
 

@@ -261,6 +261,9 @@ def test_bad_inputs_raise_clear_errors(problem):
         base.with_(noise_std=(0.1,))
     with pytest.raises(ValueError, match="noise_std must be 2 numbers, got None"):
         base.with_(noise_std=None)
+    with pytest.raises(ValueError, match="temperature must be at least 1.18e-38"):
+        base.with_(temperature=1e-39)
+    assert float(mppi.softmax_weights(jnp.array([3.0, 1.0, 2.0]), base.with_(temperature=2e-38).temperature)[0][1]) == 1
     with pytest.raises(ValueError, match="unknown cost_source"):
         base.with_(cost_source="cbf")
     with pytest.raises(ValueError, match="initial_control"):

@@ -70,3 +70,19 @@ def test_solve_refuses_a_grid_beyond_the_node_limit(monkeypatch):
     spec = GridSpec.from_bounds((-1.0, -1.0, -np.pi), (1.0, 1.0, np.pi), (11, 11, 9), (False, False, True))
     with pytest.raises(ValueError, match=r"nav BRT: a grid of 11 x 11 x 9 = 1,089 nodes is more than the solver's limit of 1,000"):
         reach.solve_brt(DubinsCar(), spec, np.ones(spec.shape), progress=False, label="nav BRT")
+
+
+def test_a_grid_coarser_than_the_band_is_not_converged_at_its_first_chunk():
+    """No node outside the failure set lies within the band of the zero level: the change
+    is then judged over all of them, not read as 0 (which stopped the solve after 0.01 s
+    and left 72 of the 104 unsafe nodes of the tube)."""
+    spec = GridSpec.from_bounds((-2, -2, -math.pi), (2, 2, math.pi), (11, 11, 8), (False, False, True))
+    nodes = spec.nodes()
+    failure = np.hypot(nodes[..., 0], nodes[..., 1]) - 0.68
+    assert not np.any((failure > 0) & (failure < 0.1))
+    config = SolverConfig(accuracy="low", time_chunk=0.01)
+    values, report = solve_brt(DubinsCar(), spec, failure, config, progress=False)
+    assert report.horizon > 0.1 and report.chunks > 10
+    longer, _ = solve_brt(DubinsCar(), spec, failure, SolverConfig(accuracy="low", time_chunk=0.01, band=100.0,
+                                                                   max_horizon=3.0), progress=False)
+    assert int((values <= 0).sum()) == int((longer <= 0).sum()) > int((failure <= 0).sum())

@@ -227,6 +227,31 @@ def test_rebuild_hint_names_a_track_file_that_loads(tmp_path):
     assert shlex.split(racing.rebuild_hint(load_track("oval"), COARSE))[2] == "oval"
 
 
+@pytest.mark.parametrize("settings", [
+    COARSE, racing.BrtSettings(resolution=0.07, headings=48, pad=0.02, solver=SolverConfig(accuracy="high"),
+                               model=KinematicBicycle(disturbance_max=(0.15, 0.05)))])
+def test_the_rebuild_hint_builds_the_brt_it_names(settings):
+    """The hint, parsed as `dualguard brt` parses it, gives the fingerprint that was asked for
+    (it left out --accuracy and --pad)."""
+    import shlex
+
+    import tyro
+
+    from tools.brt_tool import BrtCommand
+
+    track = load_track("oval")
+    args = shlex.split(racing.rebuild_hint(track, settings))
+    command = tyro.cli(BrtCommand, args=args[2:])
+    assert racing.fingerprint_of(load_track(command.name), command.settings()) == racing.fingerprint_of(track, settings)
+
+
+def test_minus_zero_is_the_setting_zero():
+    track = load_track("oval")
+    signed = racing.BrtSettings(pad=-0.0, model=KinematicBicycle(disturbance_max=(-0.0, 0.1)))
+    plain = racing.BrtSettings(pad=0.0, model=KinematicBicycle(disturbance_max=(0.0, 0.1)))
+    assert signed == plain and racing.fingerprint_of(track, signed) == racing.fingerprint_of(track, plain)
+
+
 def test_a_footprint_that_fits_nowhere_is_refused_before_the_solve():
     wide = dataclasses.replace(COARSE, footprint=racing.Footprint(radius=3.0))
     with pytest.raises(ValueError, match="no node of the BRT grid puts the car's footprint .*radius 3 m.* on the track"):

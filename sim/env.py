@@ -28,7 +28,8 @@ class EnvConfig:
         laps: the episode ends after this many laps.
         time_limit: seconds before the episode ends (default: 30 s per lap).
         start_speed: the car starts rolling straight at this speed (m/s) on the start line.
-        obs_noise: ``(4,)`` std of Gaussian noise on the observed ``(x, y, theta, v)``.
+        obs_noise: ``(4,)`` std of Gaussian noise on the observed ``(x, y, theta, v)``
+            (the planners read ``x, y, theta``; ``v`` is for controllers that read it).
         wrong_way_distance: driving this far (m) back from the best progress is wrong way.
         randomization: domain-randomisation ranges (off by default).
     """
@@ -155,9 +156,12 @@ def step(env: Env, state: EnvState, u) -> EnvState:
     t_index = state.step + 1
     t = t_index.astype(jnp.float32) * env.control_dt
     obs = plant_lib.observe(env.plant, new_plant).astype(jnp.float32)
-    laps = events.lap_update(env.geom, env.track_length, state.laps, obs[:2], t)
     clearance, worst_xy = events.footprint_clearance(env.geom, plant_lib.footprint(env.plant, new_plant))
     healthy = plant_lib.healthy(env.plant, new_plant) & jnp.isfinite(clearance)
+    # A diverged step's position (NaN, or kilometres away) projects anywhere on the centre
+    # line: the lap count and distance stay those of the state it left.
+    laps = jax.tree_util.tree_map(lambda new, old: jnp.where(healthy, new, old),
+                                  events.lap_update(env.geom, env.track_length, state.laps, obs[:2], t), state.laps)
     reason = jnp.select(
         [~healthy, clearance < 0, laps.best - laps.distance > env.config.wrong_way_distance,
          laps.laps >= env.config.laps, t_index >= env.max_steps],

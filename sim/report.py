@@ -148,7 +148,13 @@ def _first_lap_end(d, i, length) -> int:
 
 
 def table_png(summary: dict) -> bytes:
-    """Bar charts of the table's main columns."""
+    """Bar charts of the table's main columns, as PNG bytes."""
+    return _figure_bytes(table_figure(summary))
+
+
+def table_figure(summary: dict):
+    """The figure of :func:`table_png`: one bar chart per column, a controller without a
+    value (no lap, no episode to compare) marked n/a instead of a bar."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -161,9 +167,14 @@ def table_png(summary: dict) -> bytes:
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     for ax, (key, title) in zip(axes.ravel(), columns):
         vals = [summary["controllers"][n][key] for n in names]
-        vals = [v if v is not None and math.isfinite(v) else 0.0 for v in vals]
-        ax.bar(range(len(names)), vals, color=["#1f77b4" if n != "dualguard" else "#d62728" for n in names])
+        known = [v is not None and math.isfinite(v) for v in vals]
+        # A missing value (no lap completed, no episode to compare) is no bar of zero height.
+        ax.bar([i for i, k in enumerate(known) if k], [v for v, k in zip(vals, known) if k],
+               color=["#1f77b4" if n != "dualguard" else "#d62728" for n, k in zip(names, known) if k])
+        for i in (i for i, k in enumerate(known) if not k):
+            ax.text(i, 0.0, "n/a", ha="center", va="bottom", fontsize=8, color="0.4")
         ax.set_xticks(range(len(names)), labels, fontsize=7)
+        ax.set_xlim(-0.6, len(names) - 0.4)
         ax.set_title(title)
     fig.tight_layout()
-    return _figure_bytes(fig)
+    return fig

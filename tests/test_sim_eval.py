@@ -264,3 +264,29 @@ def test_a_diverged_episode_ends_unstable_where_the_car_last_was():
     assert int(final.reason) == events.UNSTABLE
     xy = np.asarray(final.event_xy)
     assert np.all(np.isfinite(xy)) and np.linalg.norm(xy - np.asarray(track.start_pose[:2])) < 1.0
+    # The diverged position counts for no lap and no distance (it projects anywhere).
+    assert int(final.laps.laps) == 0 and 0.0 <= float(final.laps.distance) < 1.0
+
+
+def test_the_table_chart_marks_missing_values_not_zero_bars():
+    """A controller that completed no lap has no lap time: n/a on the chart, no bar of 0 s."""
+    import matplotlib.pyplot as plt
+
+    from dualguard.controllers import CONTROLLER_NAMES
+    from sim import report
+
+    row = dict(failure_rate=0.0, rel_cost=1.0, comp_time_ms=5.0, speed_mps=1.2, lap_time_s=17.0, interventions=0.1)
+    rows = {n: dict(row) for n in CONTROLLER_NAMES}
+    rows["dualguard"].update(lap_time_s=None)
+    rows["shield_mppi"].update(rel_cost=float("nan"))
+    fig = report.table_figure({"controllers": rows})
+    axes = {ax.get_title(): ax for ax in fig.axes}
+    for title, missing in (("lap time (s)", "dualguard"), ("relative cost", "shield_mppi")):
+        ax = axes[title]
+        bars = [p for p in ax.patches if p.get_height() > 0]
+        assert len(bars) == len(CONTROLLER_NAMES) - 1
+        assert not any(abs(p.get_x() + p.get_width() / 2 - CONTROLLER_NAMES.index(missing)) < 0.1 for p in bars)
+        assert [t.get_text() for t in ax.texts] == ["n/a"]
+    assert len(axes["failure rate"].patches) == len(CONTROLLER_NAMES) and not axes["failure rate"].texts
+    plt.close(fig)
+    assert report.table_png({"controllers": rows}).startswith(b"\x89PNG")

@@ -47,7 +47,7 @@ class EvalCommand:
     threshold: str = "auto"
     """Filter threshold on V, or 'auto' (one step's worst fall of V plus the grid's error)."""
     obs_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    """Std of observation noise on x, y (m), theta (rad), v (m/s)."""
+    """Std of observation noise on x, y (m), theta (rad), v (m/s); the six planners read x, y and theta only (the kinematic model takes V as a control), so the v noise changes nothing for them."""
     friction: tuple[float, float] = (1.0, 1.0)
     """Domain randomisation: friction scale range."""
     mass: tuple[float, float] = (1.0, 1.0)

@@ -4,7 +4,8 @@
 jit/vmap-friendly; ``u = (V_cmd, delta_cmd)`` is held for one control period (50 Hz)
 with the plant's physics substeps inside. The observation is the planner's state
 ``(x, y, theta)`` plus the measured speed, with optional Gaussian noise. Failures are
-judged on the chassis footprint in the MJX state, never on the planner's model.
+judged on the car's outline (chassis and wheels, as steered) in the MJX state, never on the
+planner's model.
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ def step(env: Env, state: EnvState, u) -> EnvState:
     t_index = state.step + 1
     t = t_index.astype(jnp.float32) * env.control_dt
     obs = plant_lib.observe(env.plant, new_plant).astype(jnp.float32)
-    clearance, worst_xy = events.footprint_clearance(env.geom, plant_lib.footprint(env.plant, new_plant))
+    clearance, worst_xy = events.outline_clearance(env.geom, plant_lib.outline(env.plant, new_plant))
     healthy = plant_lib.healthy(env.plant, new_plant) & jnp.isfinite(clearance)
     # A diverged step's position (NaN, or kilometres away) projects anywhere on the centre
     # line: the lap count and distance stay those of the state it left.

@@ -95,3 +95,11 @@ def footprint_clearance(geom: TrackGeometry, corners) -> tuple[jax.Array, jax.Ar
     j = jnp.argmax(depth)
     cut = depth[j] > 0
     return jnp.where(cut, jnp.minimum(d[i], -depth[j]), d[i]), jnp.where(cut & (-depth[j] < d[i]), vertices[j], corners[i])
+
+
+def outline_clearance(geom: TrackGeometry, parts) -> tuple[jax.Array, jax.Array]:
+    """:func:`footprint_clearance` of a car made of convex parts (the chassis and the
+    wheels, ``parts (P, 4, 2)``): the least over the parts, and that part's worst point."""
+    clearance, xy = jax.vmap(lambda corners: footprint_clearance(geom, corners))(parts)
+    k = jnp.argmin(clearance)
+    return clearance[k], xy[k]

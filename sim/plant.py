@@ -140,6 +140,10 @@ class CarGeometry:
         track: left-to-right wheel centre distance ``w``.
         wheel_radius: tyre radius ``r``.
         chassis: chassis rectangle ``(x_min, x_max, y_min, y_max)`` in the body frame.
+        wheel_centers: ``(x, y)`` of the fl, fr, rl, rr wheel centres in the body frame
+            (the front ones on their steering axes).
+        wheel_half_width: half the width of a wheel (its visual cylinder; the tyre radius
+            where a wheel has none), for the car's outline.
         steer_limit: the steering joints' mechanical limit (rad).
         rest_qpos: ``(nq,)`` settled qpos of a car at the origin, heading 0.
     """
@@ -150,6 +154,8 @@ class CarGeometry:
     chassis: tuple[float, float, float, float]
     steer_limit: float
     rest_qpos: tuple[float, ...]
+    wheel_centers: tuple[tuple[float, float], ...] = ()
+    wheel_half_width: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -281,13 +287,19 @@ def _measure_geometry(m: mujoco.MjModel, ids: PlantIds, config: PlantConfig) -> 
             f"steer_max={math.degrees(config.steer_max):.2f} deg needs an inner wheel angle of"
             f" {math.degrees(inner):.2f} deg, beyond the steering range"
             f" {math.degrees(steer_limit):.2f} deg")
+    radius = radii.pop()
+    wheel_bodies = [int(m.geom_bodyid[_id(m, mujoco.mjtObj.mjOBJ_GEOM, n)]) for n in TYRE_GEOMS]
+    widths = [float(m.geom_size[g, 1]) for g in range(m.ngeom)
+              if m.geom_bodyid[g] in wheel_bodies and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER]
     return CarGeometry(
         wheelbase=wheelbase,
         track=track,
-        wheel_radius=radii.pop(),
+        wheel_radius=radius,
         chassis=(float(cx - sx), float(cx + sx), float(cy - sy), float(cy + sy)),
         steer_limit=steer_limit,
         rest_qpos=_rest_qpos(m, ids),
+        wheel_centers=tuple((float(p[0]), float(p[1])) for p in front + rear),
+        wheel_half_width=max(widths) if widths else radius,
     )
 
 
@@ -525,6 +537,29 @@ def footprint(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
     corners = jnp.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
     pos, rot, _ = _root(plant, state)
     return (corners @ rot.T + pos)[:, :2]
+
+
+def outline(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
+    """The car's outline ``(5, 4, 2)`` in world ``(x, y)``: the chassis rectangle of
+    :func:`footprint`, then the fl, fr, rl, rr wheels (tyre radius by
+    ``wheel_half_width``, the front ones turned to their steering joints' angles), each
+    counter-clockwise and projected as the footprint is. The wheels stick out past the
+    chassis: 2.5 mm going straight, 17 mm at full lock.
+    """
+    g = plant.geometry
+    data = state.data if isinstance(state, PlantState) else state
+    x0, x1, y0, y1 = g.chassis
+    r, w = g.wheel_radius, g.wheel_half_width
+    wheel = jnp.array([[-r, -w], [r, -w], [r, w], [-r, w]])
+    angles = [data.qpos[i] for i in plant.ids.steer_qpos] + [jnp.zeros(())] * (len(g.wheel_centers) - 2)
+    parts = [jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])]
+    for (cx, cy), a in zip(g.wheel_centers, angles):
+        c, s = jnp.cos(a), jnp.sin(a)
+        parts.append(jnp.stack([c * wheel[:, 0] - s * wheel[:, 1] + cx, s * wheel[:, 0] + c * wheel[:, 1] + cy], -1))
+    body = jnp.stack(parts)
+    pos, rot, _ = _root(plant, state)
+    corners = jnp.concatenate([body, jnp.zeros(body.shape[:-1] + (1,))], -1)
+    return (corners @ rot.T + pos)[..., :2]
 
 
 # No RC car moves this fast (m/s): a body speed beyond it is a simulation that blew up.

@@ -97,12 +97,18 @@ def track_field(track: Track, spec2d: GridSpec) -> GridField:
     return GridField.from_channels(spec2d, values, outside=(-1.0, OUTSIDE_CENTER_DISTANCE))
 
 
-def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin: float = 0.4) -> GridSpec:
-    """The BRT grid: the track's bounding box plus ``margin``, ``resolution`` metres, theta periodic."""
+def check_grid_settings(resolution: float, headings: int) -> None:
+    """The rules :func:`brt_grid` puts on its spacing and heading count, which need no
+    track (a command checks them before loading one); a ValueError naming the setting."""
     if not (math.isfinite(resolution) and resolution > 0):
-        raise ValueError(f"resolution must be positive, got {resolution!r}")
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
     if not isinstance(headings, int) or headings < 4:
         raise ValueError(f"headings must be an integer >= 4, got {headings!r}")
+
+
+def brt_grid(track: Track, resolution: float = 0.05, headings: int = 64, margin: float = 0.4) -> GridSpec:
+    """The BRT grid: the track's bounding box plus ``margin``, ``resolution`` metres, theta periodic."""
+    check_grid_settings(resolution, headings)
     lo = track.bounds[0] - margin
     hi = track.bounds[1] + margin
     shape = tuple(int(math.ceil((h - l) / resolution)) + 1 for l, h in zip(lo, hi))

@@ -154,8 +154,8 @@ class CarGeometry:
     chassis: tuple[float, float, float, float]
     steer_limit: float
     rest_qpos: tuple[float, ...]
-    wheel_centers: tuple[tuple[float, float], ...] = ()
-    wheel_half_width: float = 0.0
+    wheel_centers: tuple[tuple[float, float], ...]
+    wheel_half_width: float
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -527,16 +527,27 @@ def observe(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
     return jnp.stack([pos[0], pos[1], theta, rot[:, 0] @ vel])
 
 
+def _chassis_corners(g: CarGeometry) -> jax.Array:
+    """The chassis rectangle ``(4, 2)`` in the body frame, counter-clockwise from rear-right."""
+    x0, x1, y0, y1 = g.chassis
+    return jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+
+def _to_world(plant: Plant, state: PlantState | mjx.Data, body_xy: jax.Array) -> jax.Array:
+    """Body-frame points ``(..., 2)`` at ground level, projected to world ``(x, y)``
+    through the body's full 3-D orientation."""
+    pos, rot, _ = _root(plant, state)
+    points = jnp.concatenate([body_xy, jnp.zeros(body_xy.shape[:-1] + (1,))], -1)
+    return (points @ rot.T + pos)[..., :2]
+
+
 def footprint(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
     """Chassis rectangle corners ``(4, 2)`` in world ``(x, y)``, counter-clockwise.
 
     Order in the body frame: rear-right, front-right, front-left, rear-left, each
     projected from ground level through the body's full 3-D orientation.
     """
-    x0, x1, y0, y1 = plant.geometry.chassis
-    corners = jnp.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
-    pos, rot, _ = _root(plant, state)
-    return (corners @ rot.T + pos)[:, :2]
+    return _to_world(plant, state, _chassis_corners(plant.geometry))
 
 
 def outline(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
@@ -548,18 +559,14 @@ def outline(plant: Plant, state: PlantState | mjx.Data) -> jax.Array:
     """
     g = plant.geometry
     data = state.data if isinstance(state, PlantState) else state
-    x0, x1, y0, y1 = g.chassis
     r, w = g.wheel_radius, g.wheel_half_width
     wheel = jnp.array([[-r, -w], [r, -w], [r, w], [-r, w]])
-    angles = [data.qpos[i] for i in plant.ids.steer_qpos] + [jnp.zeros(())] * (len(g.wheel_centers) - 2)
-    parts = [jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])]
+    angles = [data.qpos[i] for i in plant.ids.steer_qpos] + [0.0, 0.0]  # the rear wheels do not steer
+    parts = [_chassis_corners(g)]
     for (cx, cy), a in zip(g.wheel_centers, angles):
         c, s = jnp.cos(a), jnp.sin(a)
         parts.append(jnp.stack([c * wheel[:, 0] - s * wheel[:, 1] + cx, s * wheel[:, 0] + c * wheel[:, 1] + cy], -1))
-    body = jnp.stack(parts)
-    pos, rot, _ = _root(plant, state)
-    corners = jnp.concatenate([body, jnp.zeros(body.shape[:-1] + (1,))], -1)
-    return (corners @ rot.T + pos)[..., :2]
+    return _to_world(plant, state, jnp.stack(parts))
 
 
 # No RC car moves this fast (m/s): a body speed beyond it is a simulation that blew up.

@@ -63,12 +63,14 @@ def named(err: Exception, options: Mapping[str, str], error: type[Exception] = C
 
 
 def check_brt_grid(resolution: float, headings: int) -> None:
-    """A CommandError naming --resolution or --headings unless they make a BRT grid
-    (:func:`dualguard.racing.brt_grid`'s rules), before any track or BRT work."""
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise CommandError(f"--resolution must be a positive number of metres, got {resolution!r}")
-    if headings < 4:
-        raise CommandError(f"--headings must be an integer >= 4, got {headings!r}")
+    """:func:`dualguard.racing.check_grid_settings` as a CommandError naming --resolution or
+    --headings, before any track or BRT work."""
+    from dualguard import racing
+
+    try:
+        racing.check_grid_settings(resolution, headings)
+    except ValueError as err:
+        raise named(err, {"resolution": "--resolution", "headings": "--headings"}) from None
 
 
 def parse_threshold(text: str) -> float | None:

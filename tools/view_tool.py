@@ -102,7 +102,7 @@ class ViewCommand:
         settings = dataclasses.replace(
             settings, v_max=setup.task.v_max, penalty=setup.base_config.penalty,
             shield_weight=setup.base_config.shield_weight,
-            threshold=app.auto_threshold(setup) if threshold is None else threshold)
+            threshold=setup.base_config.filter_threshold if threshold is None else threshold)
         options = app.LiveOptions(settings=settings, host=self.host, port=self.port, seed=self.seed,
                                   speed=self.speed, laps=self.laps, draw=draw,
                                   verbose=self.measure_seconds is None)

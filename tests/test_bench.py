@@ -195,7 +195,9 @@ def test_bench_sim_json(cache, capsys):
 def early_end(tmp_path_factory):
     """``(row, placements)``: `bench sim` of 2 cars for 400 steps with a planner of K = 4,
     H = 2 on the oval, both off the track well before the end (the reviewer's setting),
-    and how often inputs were placed on the devices."""
+    and how often inputs were placed on the devices. The planner runs the fused kernel
+    (interpreted) at 2 samples per program, so the run checks `--backend` and `--blocks`
+    too."""
     import contextlib
     import io
 
@@ -210,7 +212,7 @@ def early_end(tmp_path_factory):
         with contextlib.redirect_stdout(out):
             assert main(["bench", "sim", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                          "--planners", "obs_penalty", "--samples", "4", "--horizon", "2", "--cars", "2",
-                         "--steps", "400", "--repeats", "2"]) == 0
+                         "--steps", "400", "--repeats", "2", "--backend", "pallas_interpret", "--blocks", "2"]) == 0
     (row,) = [json.loads(line) for line in out.getvalue().splitlines() if line.startswith("{")]
     return row, placements
 
@@ -220,6 +222,7 @@ def test_bench_sim_counts_only_the_car_seconds_simulated(early_end):
     ran (it counted 2 x 400 x 0.02 = 16 car-seconds never simulated) and says both ended."""
     row, _ = early_end
     assert row["ended_cars"] == 2 and row["steps"] == 400
+    assert row["rollout"] == "pallas_interpret" and row["block"] == 2
     steps_run = row["car_seconds"] / 0.02
     assert 2 <= steps_run < 2 * 400 and steps_run == pytest.approx(round(steps_run))
     assert row["car_seconds_per_second"] == pytest.approx(row["car_seconds"] / row["seconds"])
@@ -239,8 +242,8 @@ def test_bench_sim_prints_a_table_without_json(cache, capsys):
     assert main(["bench", "sim", "--track", "oval", "--planners", "none", "--cars", "2", "--steps", "2",
                  "--repeats", "1"]) == 0
     header, rule, row = capsys.readouterr().out.splitlines()
-    assert header.split()[:5] == ["impl", "planner", "cars", "devices", "car-s/s"] and set(rule) <= {"-", " "}
-    assert row.split()[:4] == ["jax", "none", "2", "1"]
+    assert header.split()[:6] == ["impl", "planner", "block", "cars", "devices", "car-s/s"] and set(rule) <= {"-", " "}
+    assert row.split()[:5] == ["jax", "none", "-", "2", "1"]
 
 
 def test_bench_brt_refuses_bad_repeats_and_no_tracks(capsys):
@@ -268,6 +271,21 @@ _SIM = ["bench", "sim", "--json", "--track", "oval", "--resolution", "0.2", "--h
 ])
 def test_bench_sim_refuses_bad_options_before_any_work(capsys, args, message):
     assert main(_SIM + args) == 2
+    captured = capsys.readouterr()
+    assert f"dualguard: error: {message}" in captured.err and not captured.out, captured.err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--planners", "dualguard", "--blocks", "16"],
+     "--blocks needs the fused kernel (--backend pallas, or auto on a GPU); the scan backend has no programs"),
+    (["--planners", "none", "--backend", "pallas_interpret", "--blocks", "16"],
+     "--blocks needs a planner run (--planners has only 'none')"),
+    (["--planners", "dualguard", "--backend", "pallas_interpret", "--blocks", "12"],
+     "--blocks takes powers of two, got 12"),
+])
+def test_bench_sim_refuses_blocks_it_cannot_use(capsys, args, message):
+    """On the CPU (auto: the scan), blocks would give rows that differ in nothing but their label."""
+    assert main([a for a in _SIM if a not in ("--planners", "none")] + args) == 2
     captured = capsys.readouterr()
     assert f"dualguard: error: {message}" in captured.err and not captured.out, captured.err
 

@@ -71,9 +71,7 @@ class PlannerBench:
             refuse_options(self, _RACE_ONLY, "--task nav", "racing options; nav uses the `dualguard nav` world and its BRT")
         else:
             check_brt_grid(self.resolution, self.headings)
-        for b in self.blocks:
-            if b < 1 or b & (b - 1):
-                raise CommandError(f"--blocks takes powers of two, got {b}")
+        _check_blocks(self.blocks)
         if self.cpu_cores and self.xla_cpu_threads:
             raise CommandError("give --cpu-cores or --xla-cpu-threads, not both")
         if self.cpu_cores:
@@ -142,6 +140,13 @@ def _at_least(option: str, values: tuple[int, ...], low: int = 1) -> None:
     for v in values:
         if v < low:
             raise CommandError(f"{option} must be at least {low}, got {v}")
+
+
+def _check_blocks(blocks: tuple[int, ...]) -> None:
+    """Refuses (one line) a ``--blocks`` value that is not a power of two."""
+    for b in blocks:
+        if b < 1 or b & (b - 1):
+            raise CommandError(f"--blocks takes powers of two, got {b}")
 
 
 def _some(option: str, values: tuple) -> None:
@@ -310,6 +315,10 @@ class SimBench:
     """BRT grid spacing (metres)."""
     headings: int = 64
     """BRT headings."""
+    backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
+    """Rollout backend of the planner runs: 'auto' (the fused kernel on a GPU, the scan elsewhere), 'scan', 'pallas' or 'pallas_interpret' (the kernel on a CPU, slow: for checks). Rows say the one that ran in `rollout`."""
+    blocks: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the planner's own)")] = ()
+    """Samples per Pallas program to compare in the planner runs (the planner's own is 16 for DualGuard, 32 for the others); one row each, saying it in `block`. The scan backend has no programs and refuses it."""
 
     def run(self) -> int:
         import time
@@ -325,7 +334,7 @@ class SimBench:
         runs = self._runs(cars, counts, limit, len(visible))
         track = load_track(self.track)
         setup = None  # physics alone needs no BRT
-        if any(planner != "none" for planner, _, _ in runs):
+        if any(planner != "none" for planner, *_ in runs):
             setup = racing.load_setup(self.track, racing.BrtSettings(resolution=self.resolution,
                                                                      headings=self.headings),
                                       log=lambda m: print(m, file=sys.stderr))
@@ -335,10 +344,12 @@ class SimBench:
             env = env_lib.make_env(track, env_lib.EnvConfig(laps=100),
                                    plant_config=plant_lib.PlantConfig(impl=impl))
             plant = env.plant
-            for planner, n, d in runs:
+            for planner, n, d, block in runs:
                 keys = jax.random.split(jax.random.PRNGKey(0), n)
                 cfg = None if planner == "none" else controllers.controller_config(
-                    planner, setup.base_config.with_(samples=self.samples, horizon=self.horizon, record=False))
+                    planner, setup.base_config.with_(samples=self.samples, horizon=self.horizon, record=False,
+                                                     backend=self.backend, block=block))
+                rollout = cfg and cfg.resolved_backend()
                 lower, args = _sim_program(cfg, env, setup, keys, self.steps, visible[:d])
                 t0 = time.perf_counter()
                 compiled = lower(*args).compile()
@@ -351,7 +362,8 @@ class SimBench:
                 car_seconds = float(ran.sum()) * env.control_dt
                 row = {"cars": n, "planner": planner, "impl": impl, "devices": d, "backend": dev["backend"],
                        "device": dev["device"], "samples": self.samples if planner != "none" else 0,
-                       "horizon": self.horizon if planner != "none" else 0, "steps": self.steps,
+                       "horizon": self.horizon if planner != "none" else 0, "rollout": rollout,
+                       "block": cfg.program_samples if rollout and rollout != "scan" else None, "steps": self.steps,
                        "ended_cars": int((ran < self.steps).sum()), "car_seconds": car_seconds,
                        "seconds": best, "car_seconds_per_second": car_seconds / best,
                        "physics_steps_per_second": float(ran.sum()) * plant.n_substeps / best,
@@ -360,14 +372,16 @@ class SimBench:
                 if self.json:
                     print(dumps(row), flush=True)
         if not self.json:
-            print_table(["impl", "planner", "cars", "devices", "car-s/s", "seconds", "steps", "ended", "compile s"],
-                        [[r["impl"], r["planner"], str(r["cars"]), str(r["devices"]),
+            print_table(["impl", "planner", "block", "cars", "devices", "car-s/s", "seconds", "steps", "ended",
+                         "compile s"],
+                        [[r["impl"], r["planner"], str(r["block"] or "-"), str(r["cars"]), str(r["devices"]),
                           f"{r['car_seconds_per_second']:.1f}", f"{r['seconds']:.3f}", str(r["steps"]),
                           str(r["ended_cars"]), f"{r['compile_seconds']:.1f}"] for r in rows])
         return 0
 
-    def _runs(self, cars, counts, limit: int, visible: int) -> list[tuple[str, int, int]]:
-        """The ``(planner, cars, devices)`` runs, the options checked first (one line each)."""
+    def _runs(self, cars, counts, limit: int, visible: int) -> list[tuple[str, int, int, int | None]]:
+        """The ``(planner, cars, devices, block)`` runs (block None: the planner's own,
+        and for physics alone), the options checked first (one line each)."""
         for option, values in (("--cars", cars), ("--devices", counts), ("--steps", (self.steps,)),
                                ("--repeats", (self.repeats,)), ("--samples", (self.samples,)),
                                ("--horizon", (self.horizon,))):
@@ -382,7 +396,14 @@ class SimBench:
         for p in self.planners:
             if p != "none" and p not in controllers.CONTROLLERS:
                 raise CommandError(f"--planners: unknown {p!r}; valid: none, {', '.join(controllers.CONTROLLER_NAMES)}")
-        runs = [(p, n, d) for p in self.planners for n in cars for d in counts
+        _check_blocks(self.blocks)
+        if self.blocks and (self.backend == "scan" or (self.backend == "auto" and jax.default_backend() != "gpu")):
+            raise CommandError("--blocks needs the fused kernel (--backend pallas, or auto on a GPU); the scan "
+                               "backend has no programs")
+        if self.blocks and set(self.planners) == {"none"}:
+            raise CommandError("--blocks needs a planner run (--planners has only 'none')")
+        runs = [(p, n, d, b) for p in self.planners for n in cars for d in counts
+                for b in ((None,) if p == "none" else self.blocks or (None,))
                 if (p == "none" or n <= limit) and n % d == 0]
         if not runs:
             joined = lambda xs: " ".join(map(str, xs))  # noqa: E731

@@ -167,6 +167,9 @@ def brt_recipe(world: NavWorld, model, spec: GridSpec, solver: SolverConfig) -> 
             "grid": spec.to_dict(), "solver": dataclasses.asdict(solver)}
 
 
+_EPISODE_STREAM = 1  # sample_episodes' random stream, apart from NavWorld.random's (stream 0: the bare seed)
+
+
 def sample_episodes(world: NavWorld, guard: ValueGrid, n: int, seed: int, min_distance: float = 4.0,
                     start_value: float = 0.3):
     """Random start states (``V > start_value``) and goals (free, ``>= min_distance`` away).
@@ -178,7 +181,9 @@ def sample_episodes(world: NavWorld, guard: ValueGrid, n: int, seed: int, min_di
         RuntimeError: ``1000 n`` draws found fewer than ``n`` pairs; it names the world's
             source (obstacle file, or random field and its seed) and ``seed``.
     """
-    rng = np.random.default_rng(seed)
+    # A stream of its own: with the bare seed, a random world of the same seed would
+    # hand its obstacle coordinates out again as start and goal coordinates.
+    rng = np.random.default_rng((seed, _EPISODE_STREAM))
     task = world.task((0.0, 0.0))
     h = world.half_size * 0.9
     starts, goals = [], []

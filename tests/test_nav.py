@@ -145,6 +145,25 @@ def test_nav_rel_cost_pairs_each_controller_with_the_reference_alone():
     assert [rows[n]["rel_cost_episodes"] for n in results] == [1, 2, 2]
 
 
+def test_episodes_draw_apart_from_a_random_world_of_the_same_seed():
+    """`dualguard nav --seed S` builds the random world and the episodes from S: drawn from
+    one stream, every start and goal coordinate was an obstacle coordinate again (both
+    draw uniformly over the same square)."""
+    from dualguard import nav
+    from dualguard.grid import ValueGrid
+
+    world = nav.NavWorld.random(5, 6)
+    spec = nav.grid_spec(world, (11, 11, 8))
+    everywhere = ValueGrid.from_values(spec, np.ones(spec.shape))
+    starts, goals = nav.sample_episodes(world, everywhere, 20, 5)
+    obstacle_coords = set(world.obstacles[:, :2].astype(np.float32).ravel().tolist())
+    drawn = set(starts[:, :2].ravel().tolist()) | set(goals.ravel().tolist())
+    assert not drawn & obstacle_coords
+    again = nav.sample_episodes(world, everywhere, 20, 5)
+    np.testing.assert_array_equal(again[0], starts)
+    assert not np.array_equal(nav.sample_episodes(world, everywhere, 20, 6)[0], starts)
+
+
 def test_too_cluttered_an_arena_names_what_it_was_built_from(cache):
     from dualguard import nav
     from dualguard.grid import ValueGrid

@@ -179,14 +179,20 @@ def test_bench_brt_json(cache, capsys):
 
 
 def test_bench_sim_json(cache, capsys):
-    """Physics alone: one row, and no BRT built or read for it."""
+    """Physics alone: one row, and no BRT built or read for it. The constant command
+    drives both cars off the oval within about 100 of the 400 steps: the loop stops
+    there, as the planner's does (it ran all 400 steps, and the row counted only 200 of them)."""
     assert main(["bench", "sim", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
-                 "--planners", "none", "--cars", "2", "--steps", "2", "--repeats", "1"]) == 0
+                 "--planners", "none", "--cars", "2", "--steps", "400", "--repeats", "1"]) == 0
     captured = capsys.readouterr()
     (row,) = [json.loads(line) for line in captured.out.splitlines() if line.startswith("{")]
     assert row["cars"] == 2 and row["planner"] == "none" and row["devices"] == 1
-    assert row["car_seconds_per_second"] == pytest.approx(2 * 2 * 0.02 / row["seconds"])
-    assert row["car_seconds"] == pytest.approx(2 * 2 * 0.02) and row["ended_cars"] == 0
+    assert row["ended_cars"] == 2 and row["rollout"] is None and row["block"] is None
+    steps_run = row["car_seconds"] / 0.02
+    assert steps_run == pytest.approx(round(steps_run)) and row["loop_steps"] < 400
+    assert row["loop_steps"] < steps_run <= 2 * row["loop_steps"]  # the loop ran as long as the longer car
+    assert row["car_seconds_per_second"] == pytest.approx(row["car_seconds"] / row["seconds"])
+    assert row["physics_steps_per_second"] == pytest.approx(steps_run * 5 / row["seconds"])
     assert 0 < row["compile_seconds"] < row["first_call_seconds"]
     assert "BRT" not in captured.err and not list(cache.rglob("brt-*.npz"))
 
@@ -222,7 +228,7 @@ def test_bench_sim_counts_only_the_car_seconds_simulated(early_end):
     ran (it counted 2 x 400 x 0.02 = 16 car-seconds never simulated) and says both ended."""
     row, _ = early_end
     assert row["ended_cars"] == 2 and row["steps"] == 400
-    assert row["rollout"] == "pallas_interpret" and row["block"] == 2
+    assert row["rollout"] == "pallas_interpret" and row["block"] == 2 and row["loop_steps"] < 400
     steps_run = row["car_seconds"] / 0.02
     assert 2 <= steps_run < 2 * 400 and steps_run == pytest.approx(round(steps_run))
     assert row["car_seconds_per_second"] == pytest.approx(row["car_seconds"] / row["seconds"])

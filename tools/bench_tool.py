@@ -287,7 +287,8 @@ class SimBench:
     and each timed call runs the compiled loop and waits for all its outputs on the
     device (the planner's per-step records are not copied to the host). Only the control
     steps cars ran count: a car that ended (off the track, say) adds no car-seconds after
-    it, and rows say how many ended before --steps in ended_cars."""
+    it, and rows say how many ended before --steps in ended_cars. Both kinds of loop stop
+    once every car has ended; rows say how many steps the loop ran in loop_steps."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
@@ -356,7 +357,7 @@ class SimBench:
                 compile_s = time.perf_counter() - t0
                 call = lambda: jax.block_until_ready(compiled(*args))
                 t0 = time.perf_counter()
-                ran = _steps_run(call())  # every run of the same cars and keys runs the same steps
+                ran, loop_steps = _steps_run(call())  # every run of the same cars and keys runs the same steps
                 first_s = compile_s + time.perf_counter() - t0
                 best = min(_timed(call) for _ in range(self.repeats))
                 car_seconds = float(ran.sum()) * env.control_dt
@@ -364,7 +365,8 @@ class SimBench:
                        "device": dev["device"], "samples": self.samples if planner != "none" else 0,
                        "horizon": self.horizon if planner != "none" else 0, "rollout": rollout,
                        "block": cfg.program_samples if rollout and rollout != "scan" else None, "steps": self.steps,
-                       "ended_cars": int((ran < self.steps).sum()), "car_seconds": car_seconds,
+                       "ended_cars": int((ran < self.steps).sum()), "loop_steps": loop_steps,
+                       "car_seconds": car_seconds,
                        "seconds": best, "car_seconds_per_second": car_seconds / best,
                        "physics_steps_per_second": float(ran.sum()) * plant.n_substeps / best,
                        "compile_seconds": compile_s, "first_call_seconds": first_s}
@@ -432,7 +434,8 @@ def _sim_program(cfg, env, setup, keys, steps: int, devices):
     With a planner ``cfg`` it is the closed loop's own compiled loop
     (``sim.closed_loop.run_placed``, which ``closed_loop.run`` calls after placing its inputs and
     before copying every record to the host), returning ``(final states, records)``;
-    with None, cars with a constant command, returning their final states.
+    with None, cars with a constant command, returning ``(loop steps, final states)``.
+    Both loops stop once every car has ended.
     """
     from sim import closed_loop, env as env_lib
 
@@ -443,24 +446,31 @@ def _sim_program(cfg, env, setup, keys, steps: int, devices):
 
     @jax.jit
     def run(env, keys):
-        def one(key):
-            state = env_lib.reset(env, key)
-            u = jnp.array([1.0, 0.05], jnp.float32)
-            return jax.lax.scan(lambda s, _: (env_lib.step(env, s, u), None), state, None, length=steps)[0]
+        u = jnp.array([1.0, 0.05], jnp.float32)
+        step = jax.vmap(lambda state: env_lib.step(env, state, u))
+        states = jax.vmap(lambda key: env_lib.reset(env, key))(jax.lax.with_sharding_constraint(keys, batch))
 
-        return jax.vmap(one)(jax.lax.with_sharding_constraint(keys, batch))
+        def cond(carry):
+            t, states = carry
+            return (t < steps) & ~jnp.all(states.done)
+
+        return jax.lax.while_loop(cond, lambda carry: (carry[0] + 1, step(carry[1])), (jnp.int32(0), states))
 
     return run.lower, (env, keys)
 
 
-def _steps_run(out) -> np.ndarray:
-    """``(N,)`` control steps each car ran in a :func:`_sim_program` output: the steps its
-    records say were active (the closed loop stops once every car has ended), or, for the
-    physics loop (which runs every step), the steps its final state counted before it
-    ended (an ended car's state stops changing)."""
-    if isinstance(out, tuple):
-        return np.asarray(out[1].active).sum(axis=1)
-    return np.asarray(out.step)
+def _steps_run(out) -> tuple[np.ndarray, int]:
+    """``((N,) control steps each car ran, steps the loop ran)`` of a :func:`_sim_program`
+    output: for the closed loop the steps its records say were active, for the physics
+    loop the steps its final state counted before it ended (an ended car's state stops
+    changing). Both loops stop once every car has ended, so the loop ran the most any car did."""
+    from sim import closed_loop
+
+    first, second = out
+    if isinstance(second, closed_loop.StepRecord):
+        ran = np.asarray(second.active).sum(axis=1)
+        return ran, int(ran.max())
+    return np.asarray(second.step), int(first)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -232,7 +232,7 @@ class PlanInfo:
 
     Attributes:
         rollouts: ``(K, H + 1, nx)`` sampled state trajectories (None without ``record``).
-        costs: ``(K,)`` sample costs.
+        costs: ``(K,)`` sample costs (all NaN when the state is not finite).
         weights: ``(K,)`` softmax weights (sum to 1).
         filter_mask: ``(K, H)`` steps where the sample filter replaced the control
             (None without ``record``).
@@ -242,9 +242,10 @@ class PlanInfo:
         nominal: ``(H, nu)`` the optimised sequence before shifting (``nominal[0]`` is
             ``u`` before the output filter).
         value: ``()`` ``V(x)`` at the current state (NaN-free; outside the grid is unsafe).
-        state_ok: ``()`` the input state was finite (if not, ``u`` is the warm start's
-            control, neither filtered nor repaired).
-        finite_samples: ``()`` number of samples with a finite cost.
+        state_ok: ``()`` the input state was finite (if not, no sample counts, and ``u``
+            and the next warm start are the warm start's, neither filtered nor repaired).
+        finite_samples: ``()`` number of samples with a finite cost (0 when the state
+            is not finite).
     """
 
     rollouts: jax.Array | None
@@ -500,7 +501,10 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
     lo, hi = (jnp.asarray(b) for b in model.control_bounds())
     state_ok = jnp.all(jnp.isfinite(x))
     out = rollout(config, x, state.nominal, noise, guard, task, switches)
-    weights, finite = softmax_weights(out.costs, config.temperature)
+    # Rollouts from a non-finite state are meaningless even where a task's cost stays
+    # finite there (a field lookup gives its finite outside value): no sample counts.
+    costs = jnp.where(state_ok, out.costs, jnp.nan)
+    weights, finite = softmax_weights(costs, config.temperature)
     # A sample of weight 0 (a non-finite cost) may hold NaN controls, and 0 * NaN is NaN.
     weighted = jnp.where(weights[:, None, None] > 0, out.controls, 0.0)
     averaged = jnp.einsum("k,khu->hu", weights, weighted)
@@ -519,14 +523,14 @@ def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noi
         u, changed = jnp.where(active, filtered_u, u), changed | active
     # A non-finite state tells the filters nothing (its value is the outside value, its
     # gradient zero, so u*_safe would be an arbitrary corner of the control box): keep
-    # the warm start's control, which every sample's non-finite cost left in place.
+    # the warm start's control, which no sample (all count as non-finite) moved.
     u, changed = jnp.where(state_ok, u, nominal[0]), changed & state_ok
     value = guard.value(x) if guard is not None else jnp.zeros((), jnp.float32)
     shifted = jnp.concatenate([nominal[1:], nominal[-1:]], axis=0)
     # Samples from a non-finite state read the outside value, so the filter "replaced" all
     # of them; none of that reaches the car, so none is counted.
     fraction = jnp.where(state_ok, jnp.sum(out.filtered_steps) / (config.samples * config.horizon), 0.0)
-    info = PlanInfo(out.states, out.costs, weights, out.filtered, fraction, changed, nominal, value, state_ok, finite)
+    info = PlanInfo(out.states, costs, weights, out.filtered, fraction, changed, nominal, value, state_ok, finite)
     return PlannerState(shifted, state.key), u, info
 
 

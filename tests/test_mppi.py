@@ -233,6 +233,29 @@ def test_nan_state_is_flagged_and_keeps_the_warm_start(problem, name):
     np.testing.assert_array_equal(np.asarray(u), np.asarray(state.nominal[0]))
 
 
+@pytest.mark.parametrize("name", ["obs_penalty", "dualguard"])
+def test_nan_state_keeps_the_warm_start_where_the_task_cost_stays_finite(problem, name):
+    """The racing cost reads a track field, which gives its finite outside value at a NaN
+    position, so every sample's cost was finite: the planner averaged rollouts from
+    nowhere, sent their mean (DualGuard: full speed, full steer) and shifted it into the
+    warm start. Now no sample counts, and the warm start is kept whole."""
+    from dualguard.grid import GridField
+    from dualguard.racing import RacingTask
+
+    base, guard, _, x0 = problem
+    plane = GridSpec.from_bounds((-2.0, -2.0), (3.0, 2.0), (11, 9), (False, False))
+    field = GridField.from_channels(plane, np.stack([np.ones(plane.shape), np.zeros(plane.shape)], -1), (-1.0, 10.0))
+    task = RacingTask(field)
+    cfg = controller_config(name, base)
+    state, _, _ = mppi.plan(cfg, mppi.init(cfg, jax.random.PRNGKey(0)), x0, guard, task)
+    next_state, u, info = mppi.plan(cfg, state, jnp.array([np.nan, 0.0, 0.0]), guard, task)
+    assert not bool(info.state_ok) and not bool(info.output_filtered)
+    assert int(info.finite_samples) == 0 and float(np.asarray(info.weights).sum()) == 0.0
+    np.testing.assert_array_equal(np.asarray(u), np.asarray(state.nominal[0]))
+    np.testing.assert_array_equal(np.asarray(info.nominal), np.asarray(state.nominal))
+    np.testing.assert_array_equal(np.asarray(next_state.nominal[:-1]), np.asarray(state.nominal[1:]))
+
+
 def test_weights_ignore_non_finite_costs():
     w, n = mppi.softmax_weights(jnp.array([1.0, jnp.nan, 2.0, jnp.inf]), 1.0)
     assert int(n) == 2 and float(w[1]) == 0.0 and float(w[3]) == 0.0

@@ -238,7 +238,9 @@ class PlanInfo:
             (None without ``record``).
         filter_fraction: ``()`` fraction of sampled steps the filter replaced (0 when
             the state is not finite).
-        output_filtered: ``()`` whether the output filter (or Shield repair) changed ``u``.
+        output_filtered: ``()`` whether the output filter acted (``V(x) <= threshold``:
+            ``u`` is then ``u*_safe``, which may equal the plan's own ``u``) or Shield's
+            repair changed ``u``.
         nominal: ``(H, nu)`` the optimised sequence before shifting (``nominal[0]`` is
             ``u`` before the output filter).
         value: ``()`` ``V(x)`` at the current state (NaN-free; outside the grid is unsafe).

@@ -163,7 +163,8 @@ def failure_values(world: NavWorld, spec: GridSpec) -> np.ndarray:
 
 
 def brt_recipe(world: NavWorld, model, spec: GridSpec, solver: SolverConfig) -> dict:
-    return {"kind": "nav_brt", "algorithm": reach.BRT_ALGORITHM, "world": world.describe(), "model": model.reach_params(),
+    return {"kind": "nav_brt", "algorithm": reach.BRT_ALGORITHM,
+            "solver_library": reach.SOLVER_LIBRARY, "world": world.describe(), "model": model.reach_params(),
             "grid": spec.to_dict(), "solver": dataclasses.asdict(solver)}
 
 

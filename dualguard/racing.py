@@ -158,7 +158,8 @@ class BrtSettings:
 
     def recipe(self, track: Track) -> dict:
         spec = brt_grid(track, self.resolution, self.headings)
-        return {"kind": "track_brt", "algorithm": reach.BRT_ALGORITHM, "track": track.fingerprint(),
+        return {"kind": "track_brt", "algorithm": reach.BRT_ALGORITHM,
+                "solver_library": reach.SOLVER_LIBRARY, "track": track.fingerprint(),
                 "model": self.model.reach_params(),
                 "footprint": dataclasses.asdict(self.footprint), "grid": spec.to_dict(),
                 "solver": dataclasses.asdict(self.solver), "pad": self.pad}
@@ -208,10 +209,26 @@ def fingerprint_of(track: Track, settings: BrtSettings) -> str:
     return fingerprint(settings.recipe(track))
 
 
-def rebuild_hint(track: Track, settings: BrtSettings) -> str:
-    """The ``dualguard brt`` command that builds this BRT: the track by its shipped name, or
-    by the file it was read from."""
+def _settings_off_the_command(settings: BrtSettings) -> list[str]:
+    """The fields of ``settings`` that ``dualguard brt`` has no option for and that differ
+    from the defaults it builds with (``model.wheelbase``, ``footprint.radius``, ...)."""
+    command_side = {"model": KinematicBicycle(disturbance_max=settings.model.disturbance_max),
+                    "footprint": Footprint(), "solver": SolverConfig(accuracy=settings.solver.accuracy)}
+    return [f"{part}.{f.name}" for part, default in command_side.items() for f in dataclasses.fields(default)
+            if getattr(getattr(settings, part), f.name) != getattr(default, f.name)]
+
+
+def rebuild_hint(track: Track, settings: BrtSettings, path: pathlib.Path | None = None) -> str:
+    """How to build this BRT: the ``dualguard brt`` command (the track by its shipped name,
+    or by the file it was read from; ``--out path --rebuild`` with a ``path``), or, for
+    settings that command cannot give, the library call and the settings it lacks."""
     from dualguard.track import track_names, tracks_dir
+
+    off = _settings_off_the_command(settings)
+    if off:
+        where = f", path={str(path)!r}" if path is not None else ""
+        return (f"racing.track_brt(track, settings{where}, rebuild=True) in Python (`dualguard brt` has no "
+                f"option for {', '.join(off)})")
 
     where = track.name
     source = pathlib.Path(track.source) if track.source else None
@@ -226,6 +243,8 @@ def rebuild_hint(track: Track, settings: BrtSettings) -> str:
         hint += f" --accuracy {settings.solver.accuracy}"
     if settings.pad:
         hint += f" --pad {settings.pad!r}"
+    if path is not None:
+        hint += f" --out {shlex.quote(str(path))} --rebuild"
     return hint
 
 
@@ -240,7 +259,7 @@ def track_brt(track: Track, settings: BrtSettings = BrtSettings(), path: pathlib
     """
     recipe = settings.recipe(track)
     if not build:
-        hint = rebuild_hint(track, settings) + (f" --out {shlex.quote(str(path))} --rebuild" if path is not None else "")
+        hint = rebuild_hint(track, settings, path)
         if loaded is not None:
             check_fingerprint(loaded.path, loaded.fingerprint, fingerprint(recipe), hint)
             return loaded

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.metadata
 import math
 import time
 from typing import Literal
@@ -30,6 +31,9 @@ ACCURACIES = ("low", "medium", "high", "very_high")
 # solve and its convergence rule. Every recipe carries it, so a change to that code that
 # changes the values must bump it, and cached BRTs of the old code are rebuilt, not reused.
 BRT_ALGORITHM = 1
+# The HJ solver library that computes the values: every recipe carries its version too,
+# so an upgrade (pyproject pins one) rebuilds cached BRTs instead of reusing the old ones.
+SOLVER_LIBRARY = f"hj-reachability {importlib.metadata.version('hj-reachability')}"
 
 # The solve keeps about ten float32 copies of the grid: 64 M nodes take some 2.5 GB.
 # Callers that derive a grid from user settings check it against this first, so their

@@ -91,6 +91,8 @@ def test_fingerprint_tracks_every_ingredient():
 def test_a_new_brt_algorithm_is_a_new_fingerprint(monkeypatch):
     """Code that changes how a BRT is built bumps reach.BRT_ALGORITHM, so BRTs cached by the
     old code are rebuilt rather than reused (racing and nav alike)."""
+    import hj_reachability
+
     track, world = load_track("rc_lab"), nav.NavWorld.random(0, 5)
     spec = nav.grid_spec(world, (21, 21, 16))
 
@@ -102,6 +104,13 @@ def test_a_new_brt_algorithm_is_a_new_fingerprint(monkeypatch):
     monkeypatch.setattr(reach, "BRT_ALGORITHM", reach.BRT_ALGORITHM + 1)
     after = prints()
     assert before[0] != after[0] and before[1] != after[1]
+    monkeypatch.undo()
+    assert prints() == before
+    # So does another version of the solver library (the recipe names the installed one).
+    assert reach.SOLVER_LIBRARY == f"hj-reachability {hj_reachability.__version__}"
+    monkeypatch.setattr(reach, "SOLVER_LIBRARY", "hj-reachability 0.8.0")
+    upgraded = prints()
+    assert before[0] != upgraded[0] and before[1] != upgraded[1]
 
 
 def test_the_planner_integrator_is_not_part_of_the_brt():
@@ -122,7 +131,7 @@ def test_stale_file_is_refused_with_both_fingerprints(tmp_path, monkeypatch):
     track = load_track("oval")
     path = tmp_path / "oval.npz"
     racing.track_brt(track, COARSE, path=path, progress=False, log=lambda m: None)
-    other = dataclasses.replace(COARSE, footprint=racing.Footprint(radius=0.22))
+    other = dataclasses.replace(COARSE, pad=0.02)
     with pytest.raises(StaleValueFileError) as err:
         racing.track_brt(track, other, path=path, build=False)
     msg = str(err.value)
@@ -266,6 +275,20 @@ def test_the_rebuild_hint_builds_the_brt_it_names(settings):
     args = shlex.split(racing.rebuild_hint(track, settings))
     command = tyro.cli(BrtCommand, args=args[2:])
     assert racing.fingerprint_of(load_track(command.name), command.settings()) == racing.fingerprint_of(track, settings)
+
+
+def test_the_rebuild_hint_names_settings_the_command_cannot_give(tmp_path):
+    """A wheelbase, footprint or solver horizon off the defaults: the command it printed
+    built another BRT (its fingerprint was not the one asked for)."""
+    settings = dataclasses.replace(COARSE, model=KinematicBicycle(wheelbase=0.3),
+                                   footprint=racing.Footprint(radius=0.15),
+                                   solver=dataclasses.replace(COARSE.solver, max_horizon=3.0))
+    hint = racing.rebuild_hint(load_track("oval"), settings, tmp_path / "b.npz")
+    assert hint.startswith(f"racing.track_brt(track, settings, path={str(tmp_path / 'b.npz')!r}, rebuild=True) "
+                           "in Python")
+    assert "has no option for model.wheelbase, footprint.radius, solver.max_horizon)" in hint
+    assert racing.rebuild_hint(load_track("oval"), COARSE, tmp_path / "b.npz").endswith(
+        f"--out {tmp_path / 'b.npz'} --rebuild")
 
 
 def test_minus_zero_is_the_setting_zero():

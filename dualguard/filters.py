@@ -16,6 +16,10 @@ from dualguard.grid import ValueGrid
 def least_restrictive(model, guard: ValueGrid, x, u_nominal, threshold: float):
     """Eq. (10): ``u_nominal`` where ``V(x) > threshold``, else ``u*_safe(x)``.
 
+    Outside the grid (unsafe: the outside value, a zero gradient) every control is
+    ``u*_safe``, and the model's tie rule picks the top of each range; the grids of this
+    project reach past the failure set, so a car gets there only after it has failed.
+
     Args:
         x: ``(nx,)``; u_nominal: ``(nu,)``.
 

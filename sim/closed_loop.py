@@ -95,7 +95,10 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
 
     Compiled once per (planner config, environment, shapes, switches, mesh).
     """
-    num_steps = num_steps or env.max_steps
+    if num_steps is None:
+        num_steps = env.max_steps
+    elif not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer (or None: the episode's), got {num_steps!r}")
     devices = list(devices or jax.devices())
     n = keys.shape[0]
     padded = -(-n // len(devices)) * len(devices)

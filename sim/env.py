@@ -76,7 +76,20 @@ class Env:
 
     @property
     def max_steps(self) -> int:
-        return int(math.ceil(self.config.seconds / self.control_dt - 1e-9))
+        return episode_steps(self.config, self.control_dt)
+
+
+def episode_steps(config: EnvConfig, control_dt: float) -> int:
+    """Control steps in an episode of ``config`` at ``control_dt``.
+
+    Raises:
+        ValueError: the time limit gives no step (it is within rounding of zero).
+    """
+    steps = int(math.ceil(config.seconds / control_dt - 1e-9))
+    if steps < 1:
+        raise ValueError(f"time_limit must give at least one control step ({control_dt:g} s each; a part "
+                         f"of one counts as one), got {config.seconds!r}")
+    return steps
 
 
 def make_env(track: Track, config: EnvConfig = EnvConfig(), plant: plant_lib.Plant | None = None,
@@ -89,6 +102,7 @@ def make_env(track: Track, config: EnvConfig = EnvConfig(), plant: plant_lib.Pla
             f"MJX impl {impl!r} is not supported by the batched environment: MJX-Warp's Data keeps its "
             "contact and constraint buffers shared across all worlds (naconmax, njmax), so it cannot be "
             "vmapped per episode as this environment does; use impl='jax'")
+    episode_steps(config, plant.config.control_dt if plant is not None else plant_config.control_dt)
     if plant is None:
         from sim import scene
 

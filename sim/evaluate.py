@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dualguard import controllers, mppi, racing
-from sim import closed_loop, env as env_lib, events, randomize
+from sim import closed_loop, env as env_lib, events, plant as plant_lib, randomize
 from sim.timing import plan_latencies
 
 TABLE_FIELDS = ("episodes", "failures", "failure_rate", "rel_cost", "rel_cost_se", "rel_cost_episodes",
@@ -76,7 +76,9 @@ class EvalConfig:
         if repeated:
             raise ValueError(f"controller named twice: {', '.join(repeated)}")
         object.__setattr__(self, "seed", randomize.check_seed(self.seed))
-        self.env_config()  # checks laps, time_limit and obs_noise before any BRT is loaded
+        # Checks laps, time_limit and obs_noise before any BRT is loaded (evaluate's car runs
+        # at the plant's default control period).
+        env_lib.episode_steps(self.env_config(), plant_lib.PlantConfig().control_dt)
         for name in ("episodes", "laps", "samples", "horizon", "timing_repeats"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -199,7 +201,8 @@ def summarize(names, details, timing, disturbance_max, dt) -> dict:
         rel = float(np.mean(ratios)) if ratios.size else float("nan")
         rel_se = float(np.std(ratios, ddof=1) / math.sqrt(ratios.size)) if ratios.size > 1 else float("nan")
         lap_times = details["lap_times"][i]
-        mismatch = np.abs(details["mismatch"][i][arrived]) if arrived.any() else np.zeros((1, 3))
+        # No settled step (every episode diverged at once): nothing was measured, so NaN, not 0.
+        mismatch = np.abs(details["mismatch"][i][arrived]) if arrived.any() else np.full((1, 3), np.nan)
         failures = [
             {"episode": int(e), "reason": events.REASONS[int(reason[i, e])], "time_s": float(details["event_time"][i, e]),
              "x": float(details["event_xy"][i, e, 0]), "y": float(details["event_xy"][i, e, 1])}
@@ -222,7 +225,8 @@ def summarize(names, details, timing, disturbance_max, dt) -> dict:
             "max_mismatch_mps": float(mismatch[:, :2].max()),
             "p95_mismatch_mps": float(np.percentile(mismatch[:, :2].max(-1), 95)),
             "max_yaw_rate_mismatch": float(mismatch[:, 2].max()),
-            "mismatch_exceeds_bound": bool(np.any(mismatch[:, :2] > np.asarray(disturbance_max))),
+            "mismatch_exceeds_bound": (bool(np.any(mismatch[:, :2] > np.asarray(disturbance_max)))
+                                       if arrived.any() else None),
             "min_clearance_m": float(details["clearance"][i].min()),
             "cost": float(run_cost[i].mean()),
             "outcomes": {r: int(np.sum(reason[i] == k)) for k, r in enumerate(events.REASONS) if np.any(reason[i] == k)},

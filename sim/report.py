@@ -77,9 +77,9 @@ def table_text(summary: dict, samples: int, horizon: int) -> str:
         paper_cell = f" | {'-' if paper is None else f'{paper:.1f}'}" if paper_setting else ""
         lines.append(
             f"{controllers.LABELS[name]:26s} {r['failures']:>3d}/{r['episodes']:<3d}{100 * r['failure_rate']:>3.0f}% "
-            f"{rel:>15s} {r['comp_time_ms']:>12.2f} {r['speed_mps']:>9.2f} {_num(r['lap_time_s'], 7, 2)} "
+            f"{rel:>15s} {r['comp_time_ms']:>12.2f} {_num(r['speed_mps'], 9, 2)} {_num(r['lap_time_s'], 7, 2)} "
             f"{r['laps']:>5.1f} {100 * r['interventions']:>6.1f}% {_num(r['min_value'], 7, 3)} "
-            f"{r['max_mismatch_mps']:>8.3f}{paper_cell}")
+            f"{_num(r['max_mismatch_mps'], 8, 3)}{paper_cell}")
     rows = summary["controllers"]
     if "dualguard" in rows and "obs_penalty" in rows:
         ratio = rows["dualguard"]["comp_time_ms"] / rows["obs_penalty"]["comp_time_ms"]
@@ -152,10 +152,12 @@ def trajectories_png(result: EvalResult) -> bytes:
 
 
 def _first_lap_end(d, i, length) -> int:
-    """Step index where episode 0 of controller ``i`` first completed a lap (or its end)."""
+    """How many records of episode 0 of controller ``i`` its first lap spans (all without
+    one): record ``r`` is the state at ``(r + 1) dt``, so a lap of ``L`` seconds ends with
+    record ``L / dt - 1``."""
     lap_times = d["lap_times"][i, 0]
     if np.isfinite(lap_times[0]):
-        return int(round(lap_times[0] / float(d["dt"]))) + 1
+        return int(round(lap_times[0] / float(d["dt"])))
     return d["states"].shape[2]
 
 

@@ -228,6 +228,30 @@ def test_eval_refuses_a_bad_setting_before_the_brt_and_leaves_no_folder(tmp_path
     assert list(tmp_path.iterdir()) == []  # no BRT solved, no output folder made
 
 
+def test_a_time_limit_under_one_control_period_is_refused_before_the_brt(tmp_path, monkeypatch, capsys):
+    """1e-11 s is 0 control steps: it passed, loaded the BRT, compiled, and failed with an
+    IndexError from zero-length record buffers."""
+    from tools.cli import main
+
+    monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "ev"
+    assert main(["eval", "--track", "oval", "--time-limit", "1e-11", "--out", str(out)]) == 2
+    assert ("--time-limit must give at least one control step (0.02 s each; a part of one counts as one), "
+            "got 1e-11") in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="time_limit must give at least one control step"):
+        env_lib.make_env(load_track("oval"), env_lib.EnvConfig(time_limit=1e-12))
+    assert env_lib.episode_steps(env_lib.EnvConfig(time_limit=0.005), 0.02) == 1
+    # The closed loop's own step count: 0 ran the whole episode instead.
+    from dualguard import mppi
+    from dualguard.dynamics import KinematicBicycle
+
+    env = env_lib.make_env(load_track("oval"), env_lib.EnvConfig(time_limit=1.0))
+    with pytest.raises(ValueError, match="num_steps must be a positive integer .* got 0"):
+        closed_loop.run(mppi.MPPIConfig(model=KinematicBicycle()), env, None, None, jax.random.split(
+            jax.random.PRNGKey(0), 1), 0)
+
+
 def test_summary_leaves_out_the_step_on_which_an_episode_diverged():
     from sim.evaluate import summarize
 
@@ -250,6 +274,43 @@ def test_summary_leaves_out_the_step_on_which_an_episode_diverged():
     assert row["speed_mps"] == 1.0 and row["min_value"] == 0.2
     assert row["max_mismatch_mps"] == row["p95_mismatch_mps"] == 0.05
     assert row["failures"] == 1 and row["failure_events"][0]["x"] == 1.0
+
+
+def test_with_no_settled_step_the_mismatch_is_unmeasured_not_zero():
+    """Every episode diverged on its first step: nothing was measured, so the mismatch is
+    NaN and not within the bound (it read 0.000 and `mismatch_exceeds_bound` false, a
+    perfect model beside a speed of nan), and the table says n/a for both."""
+    from sim import report
+    from sim.evaluate import summarize
+
+    steps = 3
+    active = np.zeros((1, 2, steps), bool)
+    active[..., 0] = True
+    details = {"reason": np.full((1, 2), events.UNSTABLE), "active": active, "costs": np.ones((1, 2, steps)),
+               "states": np.full((1, 2, steps, 4), np.nan), "mismatch": np.full((1, 2, steps, 3), np.inf),
+               "values": np.full((1, 2, steps), 0.5), "filtered": np.zeros((1, 2, steps)),
+               "sample_filtered": np.zeros((1, 2, steps)), "lap_times": np.full((1, 2, 1), np.nan),
+               "laps": np.zeros((1, 2)), "clearance": np.ones((1, 2)), "event_time": np.full((1, 2), 0.02),
+               "event_xy": np.zeros((1, 2, 2))}
+    summary = summarize(["obs_penalty"], details, {"obs_penalty": {"median_ms": 1.0, "p90_ms": 1.0}}, (0.1, 0.1),
+                        0.02)
+    row = summary["controllers"]["obs_penalty"]
+    for field in ("speed_mps", "max_mismatch_mps", "p95_mismatch_mps", "max_yaw_rate_mismatch"):
+        assert np.isnan(row[field]), field
+    assert row["mismatch_exceeds_bound"] is None and row["failures"] == 2
+    line = report.table_text(summary, 8, 5).splitlines()[2]
+    assert "nan" not in line and line.split()[-1] == "n/a" and line.count("n/a") >= 4
+
+
+def test_the_first_lap_drawn_ends_with_the_record_that_completed_it():
+    """Record r is the state at (r + 1) dt: a 0.1 s lap at dt = 0.02 is records 0-4 (the
+    trajectory plot drew record 5 of the next lap too)."""
+    from sim import report
+
+    d = {"lap_times": np.array([[[0.1, np.nan]]]), "dt": np.float32(0.02), "states": np.zeros((1, 1, 20, 4))}
+    assert report._first_lap_end(d, 0, 1.0) == 5
+    d["lap_times"][:] = np.nan
+    assert report._first_lap_end(d, 0, 1.0) == 20
 
 
 def test_a_diverged_episode_ends_unstable_where_the_car_last_was():

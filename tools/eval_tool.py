@@ -67,7 +67,7 @@ class EvalCommand:
     disturbance: tuple[float, float] = (0.1, 0.1)
     """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model (the summary says where the MJX car's measured mismatch exceeds it)."""
     distributed: bool = False
-    """Join a multi-host JAX job first (jax.distributed.initialize, configured by its environment variables); the episodes are then sharded over every host's devices."""
+    """Join a multi-host JAX job first (jax.distributed.initialize, configured by its environment variables); the episodes are then sharded over every host's devices, and only the first process (process index 0) times the planners' calls into the results, writes them and prints the table."""
     force: bool = False
     """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
@@ -104,6 +104,11 @@ class EvalCommand:
             f"eval-{pathlib.Path(self.track).stem}-{self.seed}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
         check_output_folder(out, self.force)
         result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr))
+        if self.distributed:
+            import jax
+
+            if jax.process_index() != 0:  # one writer: the others' files would replace its own
+                return 0
         options = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()}
         if self.track not in track_names():  # a track file: replayable from any folder
             options["track"] = str(pathlib.Path(self.track).resolve())

@@ -262,6 +262,16 @@ class PlanInfo:
     finite_samples: jax.Array
 
 
+def check_backend(backend: str) -> None:
+    """Refuses an unknown rollout backend, or the compiled kernel where JAX has no GPU
+    (Triton compiles only for one), before anything is built with it."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    if backend == "pallas" and jax.default_backend() != "gpu":
+        raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
+                         f"scan, or pallas_interpret (the kernel interpreted, slow)")
+
+
 def init(config: MPPIConfig, key: jax.Array) -> PlannerState:
     """A fresh planner state with the warm start at ``initial_control``."""
     lo, hi = config.model.control_bounds()

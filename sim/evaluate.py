@@ -85,11 +85,7 @@ class EvalConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if not (math.isfinite(self.k_c) and self.k_c >= 0):
             raise ValueError(f"k_c must be >= 0, got {self.k_c!r}")
-        if self.backend not in mppi.BACKENDS:
-            raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(mppi.BACKENDS)}")
-        if self.backend == "pallas" and jax.default_backend() != "gpu":
-            raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
-                             f"scan, or pallas_interpret (the kernel interpreted, slow)")
+        mppi.check_backend(self.backend)
 
 
     def env_config(self) -> env_lib.EnvConfig:

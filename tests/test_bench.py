@@ -68,6 +68,23 @@ def test_bench_planner_refuses_bad_counts_before_any_work(capsys, args, message)
     captured = capsys.readouterr()
     assert f"dualguard: error: {message}" in captured.err and not captured.out, captured.err
 
+@pytest.mark.parametrize("args, message", [
+    (["planner", "--task", "nav", "--backends", "pallas"], "--backends: backend 'pallas' needs a GPU (JAX runs on cpu)"),
+    (["sim", "--planners", "dualguard", "--backend", "pallas"], "--backend: backend 'pallas' needs a GPU (JAX runs on cpu)"),
+])
+def test_bench_refuses_the_compiled_kernel_without_a_gpu_before_any_work(cache, capsys, args, message):
+    """Triton compiles only for a GPU: the planner bench said so only after building the
+    task's value grid, as 'Only interpret mode is supported on CPU backend'."""
+    import jax
+
+    if jax.default_backend() == "gpu":
+        pytest.skip("the compiled kernel runs here")
+    assert main(["bench", *args]) == 2
+    captured = capsys.readouterr()
+    assert f"dualguard: error: {message}; use auto or scan, or pallas_interpret" in captured.err, captured.err
+    assert "BRT" not in captured.err and not list(cache.rglob("*.npz"))
+
+
 @pytest.mark.parametrize("command", [["planner"], ["brt"],
                                      ["sim", "--planners", "none", "--cars", "2", "--steps", "1"]])
 @pytest.mark.parametrize("args, message", [

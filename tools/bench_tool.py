@@ -83,6 +83,7 @@ class PlannerBench:
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
+            _check_backend("--backends", b)
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
         dev = device_description()
         rows = []
@@ -147,6 +148,14 @@ def _check_blocks(blocks: tuple[int, ...]) -> None:
     for b in blocks:
         if b < 1 or b & (b - 1):
             raise CommandError(f"--blocks takes powers of two, got {b}")
+
+
+def _check_backend(option: str, backend: str) -> None:
+    """:func:`dualguard.mppi.check_backend` as one line naming ``option``."""
+    try:
+        mppi.check_backend(backend)
+    except ValueError as err:
+        raise CommandError(f"{option}: {err}") from None
 
 
 def _some(option: str, values: tuple) -> None:
@@ -399,6 +408,7 @@ class SimBench:
             if p != "none" and p not in controllers.CONTROLLERS:
                 raise CommandError(f"--planners: unknown {p!r}; valid: none, {', '.join(controllers.CONTROLLER_NAMES)}")
         _check_blocks(self.blocks)
+        _check_backend("--backend", self.backend)
         if self.blocks and (self.backend == "scan" or (self.backend == "auto" and jax.default_backend() != "gpu")):
             raise CommandError("--blocks needs the fused kernel (--backend pallas, or auto on a GPU); the scan "
                                "backend has no programs")

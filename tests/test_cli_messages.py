@@ -220,6 +220,24 @@ def test_eval_options_that_pass_through_keep_their_values():
                                   ["track", "show"], ["track", "export"], ["bench", "planner"], ["bench", "brt"],
                                   ["bench", "sim"]])
 def test_every_default_is_shown(capsys, monkeypatch, argv):
-    """An option whose default is worked out at run time says what it is, not '(default: )'."""
+    """Every option's help says its default once, and not empty: one worked out at run time
+    says what it is, not '(default: )' or the placeholder beside its own text ('(default:
+    64 on a CPU, ...). (default: 0)')."""
+    import re
+
     shown = _help(capsys, monkeypatch, argv)
-    assert "(default: )" not in shown and "(default: )" not in shown.replace("\n", " ")
+    options, current = {}, None
+    for line in shown.replace("│", " ").splitlines():  # boxed on a terminal, plain here
+        start = re.match(r" {2}(-h|--[\w-]+|[A-Z][A-Z_]*)\b", line)
+        if start:
+            current = start.group(1)
+            options[current] = ""
+        elif not line.startswith("   ") or not line.strip():
+            current = None
+        if current:
+            options[current] += " " + line.strip()
+    options.pop("-h", None)
+    assert options, shown
+    for name, text in options.items():
+        marks = re.findall(r"\(default: ([^)]*)\)|(\(required\))", text)
+        assert len(marks) == 1 and any(marks[0]), f"{argv} {name}: {text}"

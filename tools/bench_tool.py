@@ -305,8 +305,9 @@ class SimBench:
     """Batch sizes."""
     planners: tuple[str, ...] = ("none", "dualguard")
     """'none' (physics only) and/or controller names."""
-    planner_cars_max: int = 0
-    """Largest batch run with a planner (default: 64 on a CPU, no limit on a GPU)."""
+    planner_cars_max: Annotated[int, tyro.conf.arg(
+        help_behavior_hint="(default: 64 on a CPU, no limit on a GPU; 0 means the same)")] = 0
+    """Largest batch run with a planner."""
     samples: int = 1000
     """MPPI samples K."""
     horizon: int = 100

@@ -32,8 +32,9 @@ class BrtCommand:
     """Grid spacing in x and y, metres."""
     headings: int = 64
     """Grid nodes in heading (periodic)."""
-    out: pathlib.Path | None = None
-    """Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE); an existing one of other settings is replaced only with --rebuild."""
+    out: Annotated[pathlib.Path | None, tyro.conf.arg(
+        help_behavior_hint="(default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE)")] = None
+    """Value file to write; an existing one of other settings is replaced only with --rebuild."""
     accuracy: Literal["low", "medium", "high", "very_high"] = "medium"
     """hj_reachability scheme."""
     pad: float = 0.0

@@ -164,6 +164,37 @@ def test_episodes_draw_apart_from_a_random_world_of_the_same_seed():
     assert not np.array_equal(nav.sample_episodes(world, everywhere, 20, 6)[0], starts)
 
 
+def test_episodes_end_on_a_crash_or_at_the_goal():
+    """`run_episodes` itself (the command tests only bound its rates to [0, 1]): a car
+    0.2 m from a disc and facing it cannot turn away (2 m/s, turning radius 0.67 m) and
+    crashes; one with the goal 0.5 m ahead reaches it; one in open space does neither.
+    The planner has no safety term, so only the episode logic decides."""
+    import jax.numpy as jnp
+
+    from dualguard import mppi, nav
+    from dualguard.dynamics import DubinsCar
+    from dualguard.grid import ValueGrid
+
+    world = nav.NavWorld(np.array([[0.0, 0.0, 0.5]]), 5.0, "one disc")
+    spec = nav.grid_spec(world, (11, 11, 8))
+    unused = ValueGrid.from_values(spec, np.ones(spec.shape))
+    cfg = mppi.MPPIConfig(model=DubinsCar(), samples=16, horizon=5, dt=0.05, noise_std=(1.0,), backend="scan")
+    starts = np.array([[-0.7, 0.0, 0.0], [-3.0, 3.0, 0.0], [-3.0, -3.0, 0.0]], np.float32)
+    goals = np.array([[4.0, 4.0], [-2.5, 3.0], [4.0, -4.0]], np.float32)
+    out = nav.run_episodes(cfg, unused, world, starts, goals, num_steps=20)
+    crashed, reached, steps = (np.asarray(a) for a in (out.crashed, out.reached, out.steps))
+    np.testing.assert_array_equal(crashed, [True, False, False])
+    np.testing.assert_array_equal(reached, [False, True, False])
+    assert steps[0] <= 3 and steps[1] <= 6 and steps[2] == 20
+    margins = np.asarray(out.min_margin)
+    assert margins[0] <= 0 < margins[2]
+    # Frozen where it ended: the crashed car stays at its first state inside the disc.
+    trajectory = np.asarray(out.trajectory[0])
+    inside = np.hypot(trajectory[1:, 0], trajectory[1:, 1]) <= 0.5
+    assert inside[steps[0] - 1] and np.all(trajectory[steps[0]:] == trajectory[steps[0]])
+    np.testing.assert_array_equal(np.asarray(out.interventions), 0)
+
+
 def test_too_cluttered_an_arena_names_what_it_was_built_from(cache):
     from dualguard import nav
     from dualguard.grid import ValueGrid

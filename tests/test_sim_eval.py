@@ -84,11 +84,29 @@ def test_drive_off_the_track_fails_where_the_footprint_left(scripted):
 
 
 def test_wrong_way_is_detected(oval_env):
+    """The car started the other way round drives straight back along the track: the
+    episode ends wrong way once it is wrong_way_distance (1 m) behind its best progress,
+    there and then; the same car the right way round is still running."""
+    import dataclasses
+
     track, env = oval_env
     laps = events.lap_init(env.geom, jnp.asarray(env.start_pose[:2]), env.config.laps)
     back = jnp.asarray(track.centerline[-40], jnp.float32)  # 2 m behind the start
     laps = events.lap_update(env.geom, env.track_length, laps, back, 1.0)
-    assert float(laps.distance) < -1.5 and float(laps.best - laps.distance) > env.config.wrong_way_distance
+    assert float(laps.distance) < -1.5
+
+    def drive(env):
+        state = env_lib.reset(env, jax.random.PRNGKey(0))
+        return jax.lax.scan(lambda s, _: (env_lib.step(env, s, jnp.array([1.0, 0.0])), None), state, None,
+                            length=150)[0]
+
+    x, y, heading = env.start_pose
+    final = jax.jit(drive)(dataclasses.replace(env, start_pose=(x, y, heading + np.pi)))
+    assert env_lib.reason_names(final.reason) == ["wrong_way"] and int(final.laps.laps) == 0
+    assert -1.1 < float(final.laps.distance) < -1.0 and 0.5 < float(final.event_time) < 2.0
+    behind = np.asarray(final.event_xy) - np.asarray(env.start_pose[:2])
+    assert 1.0 < np.linalg.norm(behind) < 1.2 and float(np.dot(behind, [np.cos(heading), np.sin(heading)])) < -1.0
+    assert env_lib.reason_names(jax.jit(drive)(env).reason) == ["running"]
 
 
 def test_closed_loop_compiles_once_per_config(oval_env):
@@ -274,6 +292,49 @@ def test_summary_leaves_out_the_step_on_which_an_episode_diverged():
     assert row["speed_mps"] == 1.0 and row["min_value"] == 0.2
     assert row["max_mismatch_mps"] == row["p95_mismatch_mps"] == 0.05
     assert row["failures"] == 1 and row["failure_events"][0]["x"] == 1.0
+
+
+def test_summary_columns_by_value():
+    """Each column of the table from hand-made records, worked out here: two controllers,
+    episode 0 completes 2 laps in 4 steps, episode 1 leaves the track after 2 (what the
+    records hold after an episode ended must not count)."""
+    from sim.evaluate import summarize
+
+    dt, after = 0.02, 99.0  # `after`: a value recorded after the episode ended
+    active = np.array([[True] * 4, [True, True, False, False]])[None].repeat(2, 0)
+    states = np.zeros((2, 2, 4, 4))
+    states[..., 3] = [[1.0, 1.0, 1.0, 1.0], [2.0, 2.0, after, after]]
+    mismatch = np.full((2, 2, 4, 3), 0.05)
+    mismatch[0, 0, 2] = (0.15, 0.0, 0.3)  # dualguard: one step past the 0.1 m/s bound
+    mismatch[:, 1, 2:] = after
+    details = {"reason": np.array([[events.LAPS_COMPLETED, events.OFF_TRACK]] * 2), "active": active,
+               "costs": np.stack([np.ones((2, 4)), 2 * np.ones((2, 4))]), "states": states, "mismatch": mismatch,
+               "values": np.array([[0.5, 0.4, 0.3, 0.6], [0.2, 0.7, -after, -after]])[None].repeat(2, 0),
+               "filtered": np.array([[1, 0, 0, 1], [1, 1, 1, 1]], float)[None].repeat(2, 0),
+               "sample_filtered": np.array([[0.1, 0.2, 0.3, 0.4], [0.5, 0.6, after, after]])[None].repeat(2, 0),
+               "lap_times": np.array([[10.0, 12.0], [np.nan, np.nan]])[None].repeat(2, 0),
+               "laps": np.array([[2.0, 0.0]] * 2), "clearance": np.array([[0.3, -0.1], [0.2, -0.2]]),
+               "event_time": np.array([[0.08, 0.04]] * 2), "event_xy": np.array([[[0.0, 0.0], [1.0, 2.0]]] * 2)}
+    timing = {n: {"median_ms": m, "p90_ms": 2 * m} for n, m in (("dualguard", 3.0), ("obs_penalty", 1.5))}
+    rows = summarize(["dualguard", "obs_penalty"], details, timing, (0.1, 0.1), dt)["controllers"]
+    dg, obs = rows["dualguard"], rows["obs_penalty"]
+    for row in (dg, obs):
+        assert (row["episodes"], row["failures"], row["failure_rate"]) == (2, 1, 0.5)
+        assert row["lap_time_s"] == pytest.approx(11.0) and row["laps"] == pytest.approx(1.0)
+        assert row["interventions"] == pytest.approx(4 / 6)  # 1 0 0 1 and 1 1 over the 6 running steps
+        assert row["sample_interventions"] == pytest.approx(2.1 / 6)
+        assert row["speed_mps"] == pytest.approx(8 / 6) and row["min_value"] == pytest.approx(0.2)
+        assert row["outcomes"] == {"laps_completed": 1, "off_track": 1} and row["rel_cost_episodes"] == 1
+        assert [(e["episode"], e["reason"], e["x"]) for e in row["failure_events"]] == [(1, "off_track", 1.0)]
+    assert dg["comp_time_ms"] == 3.0 and obs["comp_time_p90_ms"] == 3.0
+    assert dg["cost"] == pytest.approx(3 * dt) and obs["cost"] == pytest.approx(6 * dt)
+    assert dg["rel_cost"] == 1.0 and obs["rel_cost"] == pytest.approx(2.0)  # episode 0 only
+    assert dg["min_clearance_m"] == pytest.approx(-0.1) and obs["min_clearance_m"] == pytest.approx(-0.2)
+    assert dg["max_mismatch_mps"] == pytest.approx(0.15) and dg["max_yaw_rate_mismatch"] == pytest.approx(0.3)
+    # per-step worst of x and y over the 6 steps: five of 0.05, one of 0.15; its 95th percentile
+    assert dg["p95_mismatch_mps"] == pytest.approx(0.05 + 0.75 * 0.10)
+    assert dg["mismatch_exceeds_bound"] is True and obs["mismatch_exceeds_bound"] is False
+    assert obs["max_mismatch_mps"] == pytest.approx(0.05)
 
 
 def test_with_no_settled_step_the_mismatch_is_unmeasured_not_zero():

@@ -169,7 +169,6 @@ def test_episodes_end_on_a_crash_or_at_the_goal():
     0.2 m from a disc and facing it cannot turn away (2 m/s, turning radius 0.67 m) and
     crashes; one with the goal 0.5 m ahead reaches it; one in open space does neither.
     The planner has no safety term, so only the episode logic decides."""
-    import jax.numpy as jnp
 
     from dualguard import mppi, nav
     from dualguard.dynamics import DubinsCar

@@ -125,6 +125,35 @@ def test_closed_loop_compiles_once_per_config(oval_env):
     assert np.all(np.isfinite(np.asarray(records.state)))
 
 
+@pytest.mark.slow
+def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it():
+    """The headline, on the real plant: the car starts turned 0.6 rad towards the wall and
+    the task rewards speed alone (no centre-line term), so MPPI without a safety term
+    drives straight off the oval; DualGuard, the same planner with both filters, stays
+    on it for the whole 4 s, with the BRT's V above 0 at every step. One compiled loop
+    runs both (traced switches), from the same key."""
+    import dataclasses
+
+    from dualguard import controllers, mppi, racing
+
+    setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
+    env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=1, time_limit=4.0))
+    x, y, heading = env.start_pose
+    towards_wall = dataclasses.replace(env, start_pose=(x, y, heading + 0.6))
+    speed_only = dataclasses.replace(setup.task, k_c=0.0)
+    base = setup.base_config.with_(samples=32, horizon=20, record=False)
+    switches = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), mppi.Switches.of(base.with_(name="plain")),
+                                      mppi.Switches.of(controllers.controller_config("dualguard", base)))
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 1), (2, 1))
+    final, records = closed_loop.run(base.with_(filter_samples=True), towards_wall, setup.guard, speed_only, keys,
+                                     None, switches)
+    assert env_lib.reason_names(final.reason) == ["off_track", "time_limit"]
+    assert float(final.event_time[0]) < 2.0 and float(final.clearance[0]) < 0 < float(final.clearance[1])
+    values = np.where(records.active, records.value, np.inf)
+    assert values[1].min() > 0 and values[0].min() < 0
+    assert float(final.laps.distance[1]) > 3.0  # it drove on (at 0.7 m/s at least), not merely slowly
+
+
 def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, capsys):
     from tools.cli import main
 

@@ -43,6 +43,8 @@ def test_the_library_example_runs():
     setup, config, u = scope["setup"], scope["config"], np.asarray(scope["u"])
     assert config.name == "dualguard" and config.filter_samples and config.filter_output
     assert config.filter_threshold == racing.auto_threshold(setup.guard, config.model, config.dt)
+    # The figure the README gives for it.
+    assert f"`dualguard.filters.recommended_threshold`; {config.filter_threshold:.2f} on `rc_lab`" in text
     lo, hi = config.model.control_bounds()
     assert u.shape == (2,) and np.all(np.isfinite(u)) and np.all((u >= lo) & (u <= hi))
     assert scope["info"].costs.shape == (config.samples,)

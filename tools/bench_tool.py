@@ -351,11 +351,13 @@ class SimBench:
                                       log=lambda m: print(m, file=sys.stderr))
         dev = device_description()
         rows = []
+        from tqdm.auto import tqdm
+
         for impl in self.impls:
             env = env_lib.make_env(track, env_lib.EnvConfig(laps=100),
                                    plant_config=plant_lib.PlantConfig(impl=impl))
             plant = env.plant
-            for planner, n, d, block in runs:
+            for planner, n, d, block in tqdm(runs, desc=f"sim bench ({impl})", file=sys.stderr, leave=False):
                 keys = jax.random.split(jax.random.PRNGKey(0), n)
                 cfg = None if planner == "none" else controllers.controller_config(
                     planner, setup.base_config.with_(samples=self.samples, horizon=self.horizon, record=False,

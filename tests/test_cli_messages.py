@@ -189,7 +189,8 @@ def test_help_phrases_are_not_broken_across_lines(capsys, monkeypatch):
     shown = _help(capsys, monkeypatch, ["eval"])
     assert ("Rollout backend: auto (Pallas on a GPU, scan on a CPU), scan, pallas (GPU only) or pallas_interpret "
             "(the Pallas kernel interpreted") in shown
-    assert "Value file to write (default: the cache, ~/.cache/dualguard or $DUALGUARD_CACHE); an existing one" in (
+    assert ("Value file to write; an existing one of other settings is replaced only with --rebuild. (default: the "
+            "cache, ~/.cache/dualguard or $DUALGUARD_CACHE)") in (
         _help(capsys, monkeypatch, ["brt"]))
     assert "at several headings as one picture; the BRT is built" in _help(capsys, monkeypatch, ["track", "show"])
 

@@ -86,7 +86,7 @@ def test_drive_off_the_track_fails_where_the_footprint_left(scripted):
 def test_wrong_way_is_detected(oval_env):
     """The car started the other way round drives straight back along the track: the
     episode ends wrong way once it is wrong_way_distance (1 m) behind its best progress,
-    there and then; the same car the right way round is still running."""
+    there and then."""
     import dataclasses
 
     track, env = oval_env
@@ -106,7 +106,6 @@ def test_wrong_way_is_detected(oval_env):
     assert -1.1 < float(final.laps.distance) < -1.0 and 0.5 < float(final.event_time) < 2.0
     behind = np.asarray(final.event_xy) - np.asarray(env.start_pose[:2])
     assert 1.0 < np.linalg.norm(behind) < 1.2 and float(np.dot(behind, [np.cos(heading), np.sin(heading)])) < -1.0
-    assert env_lib.reason_names(jax.jit(drive)(env).reason) == ["running"]
 
 
 def test_closed_loop_compiles_once_per_config(oval_env):

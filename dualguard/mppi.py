@@ -148,9 +148,7 @@ class MPPIConfig:
         return 16 if self.filter_samples else 32
 
     def resolved_backend(self) -> str:
-        if self.backend != "auto":
-            return self.backend
-        return "pallas" if jax.default_backend() == "gpu" else "scan"
+        return resolve_backend(self.backend)
 
     def with_(self, **changes) -> "MPPIConfig":
         return dataclasses.replace(self, **changes)
@@ -260,6 +258,14 @@ class PlanInfo:
     value: jax.Array
     state_ok: jax.Array
     finite_samples: jax.Array
+
+
+def resolve_backend(backend: str) -> str:
+    """The rollout backend ``backend`` names here: ``auto`` is the fused kernel on a GPU and
+    the scan elsewhere."""
+    if backend != "auto":
+        return backend
+    return "pallas" if jax.default_backend() == "gpu" else "scan"
 
 
 def check_backend(backend: str) -> None:

@@ -412,7 +412,7 @@ class SimBench:
                 raise CommandError(f"--planners: unknown {p!r}; valid: none, {', '.join(controllers.CONTROLLER_NAMES)}")
         _check_blocks(self.blocks)
         _check_backend("--backend", self.backend)
-        if self.blocks and (self.backend == "scan" or (self.backend == "auto" and jax.default_backend() != "gpu")):
+        if self.blocks and mppi.resolve_backend(self.backend) == "scan":
             raise CommandError("--blocks needs the fused kernel (--backend pallas, or auto on a GPU); the scan "
                                "backend has no programs")
         if self.blocks and set(self.planners) == {"none"}:

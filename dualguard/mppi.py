@@ -33,6 +33,9 @@ from dualguard.grid import ValueGrid
 
 COST_SOURCES = ("none", "obs", "brt", "shield")
 BACKENDS = ("auto", "scan", "pallas", "pallas_interpret")
+BATCH_CARS_FOR_WARPS = 1024
+"""Batched planners per device from which the sample filter's kernel runs one thread
+per sample (:meth:`MPPIConfig.for_batch`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +70,8 @@ class MPPIConfig:
             them. Without that lookup the second thread only repeats the first one's
             work. Programs of one warp spread over more multiprocessors, and at K = 1000
             the GPU has multiprocessors to spare (docs/benchmarks.md, "Samples per
-            program" and "a corner's channels as one row").
+            program" and "a corner's channels as one row"). A batch of many planners
+            has none to spare: :meth:`for_batch` gives the default 32 there.
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).
@@ -146,6 +150,22 @@ class MPPIConfig:
         if self.block is not None:
             return self.block
         return 16 if self.filter_samples else 32
+
+    def for_batch(self, cars: int) -> "MPPIConfig":
+        """This config for ``cars`` planners batched on one device (``vmap``).
+
+        With the sample filter and the default block, from :data:`BATCH_CARS_FOR_WARPS`
+        cars on, 32 samples per program (one thread each) instead of 16: the programs of
+        the batch fill the GPU, and the second thread of a sample then costs more issue
+        slots than its shorter wait on the value lookup gives back (on an H200 the
+        closed loop of 8192 DualGuard cars ran 14 % faster, docs/benchmarks.md,
+        "Samples per program in a batch"). Otherwise ``self``.
+        """
+        if not is_integer(cars) or cars < 1:
+            raise ValueError(f"cars must be a positive integer, got {cars!r}")
+        if self.block is None and self.filter_samples and cars >= BATCH_CARS_FOR_WARPS:
+            return self.with_(block=32)
+        return self
 
     def resolved_backend(self) -> str:
         return resolve_backend(self.backend)

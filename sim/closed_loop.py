@@ -93,7 +93,9 @@ def run(config: mppi.MPPIConfig, env: env_lib.Env, guard, task, keys, num_steps:
             episode), so one compiled loop runs every controller side by side.
         devices: the devices to spread the batch over.
 
-    Compiled once per (planner config, environment, shapes, switches, mesh).
+    The planner runs as ``config.for_batch`` of the episodes on each device (its
+    samples per program can differ from a single car's). Compiled once per (planner
+    config, environment, shapes, switches, mesh).
     """
     if num_steps is None:
         num_steps = env.max_steps
@@ -146,7 +148,9 @@ def global_array(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
 
 def _run_impl(config, num_steps, batch, env, guard, task, keys, switches):
     """The closed loop of :func:`run` on inputs already placed by :func:`mesh_placement`
-    (``batch`` their batch sharding), returning device arrays ``(final states, records)``."""
+    (``batch`` their batch sharding), returning device arrays ``(final states, records)``.
+    The planner runs as ``config.for_batch`` of the cars on each device."""
+    config = config.for_batch(keys.shape[0] // batch.mesh.size)
     sw_axis = None if switches is None else 0
     constrain = lambda tree: jax.tree_util.tree_map(lambda a: jax.lax.with_sharding_constraint(a, batch), tree)
     state, planner, loop_keys = constrain(jax.vmap(lambda k: start(config, env, k))(keys))

@@ -128,11 +128,12 @@ def test_shield_repair_matches_the_numpy_repair(problem):
 FUSED = "pallas" if jax.default_backend() == "gpu" else "pallas_interpret"
 
 
-@pytest.mark.parametrize("name", CONTROLLER_NAMES)
-def test_fused_kernel_equals_scan(problem, name):
-    """The fused rollout kernel computes what the scan computes."""
+@pytest.mark.parametrize("name, block", [(name, 16) for name in CONTROLLER_NAMES] + [("dualguard", 32)])
+def test_fused_kernel_equals_scan(problem, name, block):
+    """The fused rollout kernel computes what the scan computes, DualGuard's also with one
+    thread per sample (block 32, as a large batch runs it)."""
     base, guard, task, x0 = problem
-    cfg = controller_config(name, base.with_(samples=40, block=16))
+    cfg = controller_config(name, base.with_(samples=40, block=block))
     state = mppi.init(cfg, jax.random.PRNGKey(0))
     noise = mppi.sample_noise(cfg, jax.random.PRNGKey(1))
     scan = mppi.rollout(cfg, x0, state.nominal, noise, guard, task)
@@ -316,6 +317,21 @@ def test_samples_per_program_default_to_the_sample_filter(problem):
     assert controller_config("dualguard", base).program_samples == 16
     assert {controller_config(n, base).program_samples for n in CONTROLLER_NAMES if n != "dualguard"} == {32}
     assert controller_config("obs_penalty", base.with_(block=8)).program_samples == 8
+
+
+def test_a_large_batch_runs_the_sample_filter_one_thread_per_sample(problem):
+    """From BATCH_CARS_FOR_WARPS cars a device the filtered kernel takes 32 samples per
+    program; below it, without the filter, or with an explicit block nothing changes."""
+    base = problem[0]
+    dualguard = controller_config("dualguard", base)
+    many = mppi.BATCH_CARS_FOR_WARPS
+    assert [dualguard.for_batch(n).program_samples for n in (1, many - 1, many, 8 * many)] == [16, 16, 32, 32]
+    assert dualguard.for_batch(1) is dualguard
+    assert dualguard.with_(block=8).for_batch(many).program_samples == 8
+    assert {controller_config(n, base).for_batch(many).program_samples for n in CONTROLLER_NAMES} == {32}
+    for cars in (0, 2.5):
+        with pytest.raises(ValueError, match="cars must be a positive integer"):
+            dualguard.for_batch(cars)
 
 
 @pytest.mark.parametrize("backend", ["scan", FUSED])

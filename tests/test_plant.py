@@ -324,6 +324,25 @@ def test_step_clamps_controls(plant):
     np.testing.assert_allclose(np.asarray(u), [0.7, 25 * DEG], rtol=1e-6)
 
 
+def test_step_drives_the_clamped_command(plant, rollout, scenario):
+    """Commands outside the limits (car 0 three times too fast, car 1 below the minimum
+    speed, every steering angle tripled) drive the car as the clamped ones do, and the
+    speed command and actuator targets the step keeps are the clamped ones, not merely
+    cut by the actuators' own ranges."""
+    us = np.array(scenario["us"])
+    wild = us.copy()
+    wild[:, 0, 0] *= 3.0
+    wild[:, 1, 0] = 0.1
+    wild[:, :, 1] *= 3.0
+    clamped = np.stack([np.clip(wild[..., 0], 0.7, 1.4), np.clip(wild[..., 1], -25 * DEG, 25 * DEG)], axis=-1)
+    assert np.abs(wild - clamped).max() > 1.0
+    final_wild, obs_wild = rollout(plant, scenario["states"], jnp.asarray(wild), None)
+    final, obs = rollout(plant, scenario["states"], jnp.asarray(clamped, jnp.float32), None)
+    np.testing.assert_allclose(np.asarray(final_wild.speed_cmd), clamped[-1, :, 0], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(final_wild.data.ctrl), np.asarray(final.data.ctrl))
+    np.testing.assert_array_equal(np.asarray(obs_wild), np.asarray(obs))
+
+
 def _batch(params: R.PlantParams, n: int = 3) -> R.PlantParams:
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,)), params)
 

@@ -124,6 +124,32 @@ def test_closed_loop_compiles_once_per_config(oval_env):
     assert np.all(np.isfinite(np.asarray(records.state)))
 
 
+def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env):
+    """The closed loop of BATCH_CARS_FOR_WARPS DualGuard cars on one device traces its
+    rollout kernel at 32 samples per program (``MPPIConfig.for_batch``), not a single
+    car's 16: 64 samples make two programs a car, not four."""
+    from dualguard import controllers, mppi, racing
+
+    _, env = oval_env
+    setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
+    cfg = controllers.controller_config("dualguard", setup.base_config.with_(
+        samples=64, horizon=4, record=False, backend="pallas_interpret"))
+    cars = mppi.BATCH_CARS_FOR_WARPS
+    batch, keys, (env, guard, task) = closed_loop.mesh_placement(
+        jax.devices()[:1], jax.random.split(jax.random.PRNGKey(0), cars), (env, setup.guard, setup.task))
+    grids = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "pallas_call":
+                grids.append(eqn.params["grid_mapping"].grid)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(closed_loop.run_placed.trace(cfg, 3, batch, env, guard, task, keys, None).jaxpr.jaxpr)
+    assert cfg.program_samples == 16 and grids == [(cars, 2)]
+
+
 @pytest.mark.slow
 def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it():
     """The headline, on the real plant: the car starts turned 0.6 rad towards the wall and

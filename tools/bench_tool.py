@@ -329,7 +329,7 @@ class SimBench:
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
     """Rollout backend of the planner runs: 'auto' (the fused kernel on a GPU, the scan elsewhere), 'scan', 'pallas' or 'pallas_interpret' (the kernel on a CPU, slow: for checks). Rows say the one that ran in `rollout`."""
     blocks: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the planner's own)")] = ()
-    """Samples per Pallas program to compare in the planner runs (the planner's own is 16 for DualGuard, 32 for the others); one row each, saying it in `block`. The scan backend has no programs and refuses it."""
+    """Samples per Pallas program to compare in the planner runs (the planner's own is 32, and 16 for DualGuard below 1024 cars a device); one row each, saying it in `block`. The scan backend has no programs and refuses it."""
 
     def run(self) -> int:
         import time
@@ -376,7 +376,8 @@ class SimBench:
                 row = {"cars": n, "planner": planner, "impl": impl, "devices": d, "backend": dev["backend"],
                        "device": dev["device"], "samples": self.samples if planner != "none" else 0,
                        "horizon": self.horizon if planner != "none" else 0, "rollout": rollout,
-                       "block": cfg.program_samples if rollout and rollout != "scan" else None, "steps": self.steps,
+                       "block": cfg.for_batch(n // d).program_samples if rollout and rollout != "scan" else None,
+                       "steps": self.steps,
                        "ended_cars": int((ran < self.steps).sum()), "loop_steps": loop_steps,
                        "car_seconds": car_seconds,
                        "seconds": best, "car_seconds_per_second": car_seconds / best,

@@ -328,8 +328,11 @@ class SimBench:
     """BRT headings."""
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
     """Rollout backend of the planner runs: 'auto' (the fused kernel on a GPU, the scan elsewhere), 'scan', 'pallas' or 'pallas_interpret' (the kernel on a CPU, slow: for checks). Rows say the one that ran in `rollout`."""
-    blocks: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the planner's own)")] = ()
-    """Samples per Pallas program to compare in the planner runs (the planner's own is 32, and 16 for DualGuard below 1024 cars a device); one row each, saying it in `block`. The scan backend has no programs and refuses it."""
+    blocks: Annotated[tuple[int, ...], tyro.conf.arg(
+        help=f"Samples per Pallas program to compare in the planner runs (the planner's own is 32, and 16 for "
+             f"DualGuard below {mppi.BATCH_CARS_FOR_WARPS} cars a device); one row each, saying it in `block`. "
+             f"The scan backend has no programs and refuses it.",
+        help_behavior_hint="(default: the planner's own)")] = ()
 
     def run(self) -> int:
         import time

@@ -472,27 +472,41 @@ def test_the_table_chart_marks_missing_values_not_zero_bars():
     assert report.table_png({"controllers": rows}).startswith(b"\x89PNG")
 
 
-@pytest.mark.parametrize("steer_deg, below_mm", [(0.0, 0.3), (-25.0, 10.0)])
-def test_a_wheel_over_the_edge_is_off_track_though_the_chassis_is_not(steer_deg, below_mm):
-    """The car 2 mm inside the right edge of oval's straight by its chassis: its right
-    wheels stick out past the chassis (0.5 mm going straight, 15 mm steered to full lock),
-    and the failure check goes by the whole outline."""
-    import math
-
+@pytest.fixture(scope="module")
+def edge_clearances():
+    """``(track, clearances)``: ``clearances(pose (3,), steer)`` jitted (eager MJX took
+    minutes) gives the chassis's and the whole outline's clearance and the outline's
+    worst point for the car at rest at ``pose`` with its front wheels steered."""
     from mujoco import mjx
 
     track = load_track("oval")
     env = env_lib.make_env(track)
     plant = env.plant
+
+    @jax.jit
+    def clearances(pose, steer):
+        state = plant_lib.reset(plant, pose, 0.0)
+        qpos = state.data.qpos.at[jnp.array(plant.ids.steer_qpos)].set(plant_lib.ackermann(plant, steer))
+        state = plant_lib.PlantState(data=mjx.forward(plant.mjx_model, state.data.replace(qpos=qpos)),
+                                     speed_cmd=state.speed_cmd)
+        chassis, _ = events.footprint_clearance(env.geom, plant_lib.footprint(plant, state))
+        whole, xy = events.outline_clearance(env.geom, plant_lib.outline(plant, state))
+        return chassis, whole, xy
+
+    return track, clearances
+
+
+@pytest.mark.parametrize("steer_deg, below_mm", [(0.0, 0.3), (-25.0, 10.0)])
+def test_a_wheel_over_the_edge_is_off_track_though_the_chassis_is_not(edge_clearances, steer_deg, below_mm):
+    """The car 2 mm inside the right edge of oval's straight by its chassis: its right
+    wheels stick out past the chassis (0.5 mm going straight, 15 mm steered to full lock),
+    and the failure check goes by the whole outline."""
+    import math
+
+    track, clearances = edge_clearances
     x0, y0, _ = track.start_pose
     pose = jnp.array([x0 + 1.0, y0 - float(track.width_right[0]) + 0.095 + 0.002, 0.0])
-    state = plant_lib.reset(plant, pose, 0.0)
-    angles = plant_lib.ackermann(plant, jnp.float32(math.radians(steer_deg)))
-    qpos = state.data.qpos.at[jnp.array(plant.ids.steer_qpos)].set(angles)
-    state = plant_lib.PlantState(data=mjx.forward(plant.mjx_model, state.data.replace(qpos=qpos)),
-                                 speed_cmd=state.speed_cmd)
-    chassis, _ = events.footprint_clearance(env.geom, plant_lib.footprint(plant, state))
-    whole, xy = events.outline_clearance(env.geom, plant_lib.outline(plant, state))
+    chassis, whole, xy = clearances(pose, jnp.float32(math.radians(steer_deg)))
     assert float(chassis) == pytest.approx(0.002, abs=5e-4)
     assert float(whole) < -below_mm * 1e-3 and float(xy[1]) < float(pose[1])
 

@@ -108,12 +108,19 @@ def test_wrong_way_is_detected(oval_env):
     assert 1.0 < np.linalg.norm(behind) < 1.2 and float(np.dot(behind, [np.cos(heading), np.sin(heading)])) < -1.0
 
 
-def test_closed_loop_compiles_once_per_config(oval_env):
-    from dualguard import controllers, racing
+@pytest.fixture(scope="module")
+def oval_setup():
+    """``oval``'s racing set-up with a coarse BRT (10 cm, 32 headings), built once."""
+    from dualguard import racing
+
+    return racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
+
+
+def test_closed_loop_compiles_once_per_config(oval_env, oval_setup):
+    from dualguard import controllers
 
     track, env = oval_env
-    settings = racing.BrtSettings(resolution=0.1, headings=32)
-    setup = racing.load_setup("oval", settings, log=lambda m: None)
+    setup = oval_setup
     cfg = controllers.controller_config("dualguard", setup.base_config.with_(samples=16, horizon=8, record=False))
     before = closed_loop.run_placed._cache_size()
     for seed in (0, 1):
@@ -124,14 +131,14 @@ def test_closed_loop_compiles_once_per_config(oval_env):
     assert np.all(np.isfinite(np.asarray(records.state)))
 
 
-def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env):
+def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_setup):
     """The closed loop of BATCH_CARS_FOR_WARPS DualGuard cars on one device traces its
     rollout kernel at 32 samples per program (``MPPIConfig.for_batch``), not a single
     car's 16: 64 samples make two programs a car, not four."""
-    from dualguard import controllers, mppi, racing
+    from dualguard import controllers, mppi
 
     _, env = oval_env
-    setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
+    setup = oval_setup
     cfg = controllers.controller_config("dualguard", setup.base_config.with_(
         samples=64, horizon=4, record=False, backend="pallas_interpret"))
     cars = mppi.BATCH_CARS_FOR_WARPS
@@ -151,7 +158,7 @@ def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env):
 
 
 @pytest.mark.slow
-def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it():
+def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it(oval_setup):
     """The headline, on the real plant: the car starts turned 0.6 rad towards the wall and
     the task rewards speed alone (no centre-line term), so MPPI without a safety term
     drives straight off the oval; DualGuard, the same planner with both filters, stays
@@ -159,9 +166,9 @@ def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves
     runs both (traced switches), from the same key."""
     import dataclasses
 
-    from dualguard import controllers, mppi, racing
+    from dualguard import controllers, mppi
 
-    setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
+    setup = oval_setup
     env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=1, time_limit=4.0))
     x, y, heading = env.start_pose
     towards_wall = dataclasses.replace(env, start_pose=(x, y, heading + 0.6))

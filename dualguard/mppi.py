@@ -508,24 +508,36 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False):
 
     Returns:
         ``step(state, x, guard, task, switches=None) -> (state, u, info)``, jitted with
-        :data:`PER_CALL_COMPILER_OPTIONS`. Inside a jitted closed loop, call :func:`plan`.
+        :data:`PER_CALL_COMPILER_OPTIONS`. The same ``config`` (and device) gives the same
+        function back, so its compilations are reused. Inside a jitted closed loop, call
+        :func:`plan`.
     """
-    options = control_to_host_options() if control_to_host else {}
+    return _jitted_plan(config, default_device() if control_to_host else None)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_plan(config: MPPIConfig, host_device):
+    options = {} if host_device is None else control_to_host_options(host_device)
     return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS, **options)
 
 
-def control_to_host_options() -> dict:
+def default_device() -> jax.Device:
+    """JAX's default device: ``jax_default_device`` if set, else the first local one."""
+    device = jax.config.jax_default_device
+    if isinstance(device, str):
+        device = jax.devices(device)[0]
+    return device or jax.local_devices()[0]
+
+
+def control_to_host_options(device: jax.Device | None = None) -> dict:
     """``jax.jit`` options for a plan ``(state, u, info)`` that returns ``u`` in pinned host
-    memory of JAX's default device (``jax_default_device``, else the first local one).
+    memory of ``device`` (by default :func:`default_device`).
 
     The state and info come back committed to that device, so every argument is placed
     there too: the state a call returns then chains into the next call with the same
     signature as :func:`init`'s, instead of compiling the plan a second time.
     """
-    device = jax.config.jax_default_device
-    if isinstance(device, str):
-        device = jax.devices(device)[0]
-    device = device or jax.local_devices()[0]
+    device = device or default_device()
     on_device = jax.sharding.SingleDeviceSharding(device)
     pinned = jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host")
     return {"in_shardings": on_device, "out_shardings": (on_device, pinned, on_device)}

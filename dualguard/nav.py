@@ -233,7 +233,17 @@ class EpisodeResult:
 
 def run_episodes(config: mppi.MPPIConfig, guard: ValueGrid, world: NavWorld, starts, goals, num_steps: int,
                  seed: int = 0, goal_radius: float = 0.1, disturbance: bool = False) -> EpisodeResult:
-    """Closed loop of ``config`` on every (start, goal) pair, batched and jitted."""
+    """Closed loop of ``config`` on every (start, goal) pair ``(N, 3)``, ``(N, 2)``, batched
+    and jitted (:data:`run_batch`)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), np.shape(starts)[0])
+    return run_batch(config, num_steps, float(goal_radius), bool(disturbance), jnp.asarray(starts),
+                     jnp.asarray(goals), keys, guard, world.task((0.0, 0.0)))
+
+
+def _run_batch_impl(config, num_steps, goal_radius, disturbance, starts, goals, keys, guard, base_task):
+    """The episodes of :func:`run_episodes`, one ``vmap`` lane each; the planner runs as
+    ``config.for_batch`` of their number (the GPU kernel's layout for a large batch)."""
+    config = config.for_batch(starts.shape[0])
     model = config.model
     dmax = jnp.asarray(model.disturbance_max, jnp.float32)
 
@@ -260,12 +270,13 @@ def run_episodes(config: mppi.MPPIConfig, guard: ValueGrid, world: NavWorld, sta
 
         init_carry = (start, state, jnp.array(False), jnp.array(False), jnp.array(False), jnp.int32(0),
                       jnp.float32(0.0), jnp.float32(jnp.inf), jnp.int32(0))
-        keys = jax.random.split(jax.random.fold_in(key, 1), num_steps)
-        final, xs = jax.lax.scan(body, init_carry, keys)
+        step_keys = jax.random.split(jax.random.fold_in(key, 1), num_steps)
+        final, xs = jax.lax.scan(body, init_carry, step_keys)
         _, _, _, crashed, reached, steps, cost, min_margin, interventions = final
         return EpisodeResult(crashed, reached, steps, cost, min_margin, interventions,
                              jnp.concatenate([start[None], xs], 0))
 
-    keys = jax.random.split(jax.random.PRNGKey(seed), starts.shape[0])
-    batched = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
-    return batched(jnp.asarray(starts), jnp.asarray(goals), keys, guard, world.task((0.0, 0.0)))
+    return jax.vmap(one, in_axes=(0, 0, 0, None, None))(starts, goals, keys, guard, base_task)
+
+
+run_batch = jax.jit(_run_batch_impl, static_argnums=(0, 1, 2, 3))

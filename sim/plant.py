@@ -16,8 +16,9 @@ measured.
 * ``observe`` gives the planner state plus forward speed, ``footprint`` the chassis
   rectangle for failure checks, ``healthy`` a flag that the simulation is sane.
 
-A ``Plant`` is itself a pytree whose only leaf is the ``mjx.Model``; the host model,
-config, indices and geometry are static metadata. Both ways of jitting work:
+A ``Plant`` is itself a pytree whose only leaf is the ``mjx.Model``; the host model
+(compared by its saved bytes, so two loads of one scene compile once), config, indices
+and geometry are static metadata. Both ways of jitting work:
 
 * ``jax.jit(step)(plant, state, u)`` (recommended): the model arrays are traced inputs,
   compiled once per plant (the static part keys the cache). On CPU this compiled
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import importlib.util
 import io
 import math
@@ -158,15 +160,47 @@ class CarGeometry:
     wheel_half_width: float
 
 
+class HostModel:
+    """A host ``MjModel`` as static pytree metadata, keyed by what it compiles to.
+
+    Two of them are equal when the models' saved bytes (``mj_saveModel``) are, so
+    loading the same scene twice gives plants that share ``jax.jit``'s cache instead of
+    compiling every loop again (an ``MjModel`` itself compares by identity). The digest
+    is taken once, here: a model changed afterwards keeps its old key, as its
+    ``mjx.Model``, put at the same time, keeps the old arrays.
+    """
+
+    __slots__ = ("model", "digest")
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        saved = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+        mujoco.mj_saveModel(model, None, saved)
+        self.digest = hashlib.sha256(saved.tobytes()).hexdigest()
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, HostModel) and other.digest == self.digest
+
+    def __hash__(self) -> int:
+        return hash(self.digest)
+
+    def __repr__(self) -> str:
+        return f"HostModel({self.digest[:16]})"
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Plant:
     """A compiled car: host model, ``mjx.Model`` (the only pytree leaf) and statics."""
 
-    mj_model: mujoco.MjModel
+    host: HostModel
     mjx_model: mjx.Model
     config: PlantConfig
     ids: PlantIds
     geometry: CarGeometry
+
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return self.host.model
 
     @property
     def n_substeps(self) -> int:
@@ -174,7 +208,7 @@ class Plant:
 
 
 jax.tree_util.register_dataclass(
-    Plant, data_fields=["mjx_model"], meta_fields=["mj_model", "config", "ids", "geometry"])
+    Plant, data_fields=["mjx_model"], meta_fields=["host", "config", "ids", "geometry"])
 
 
 @jax.tree_util.register_dataclass
@@ -357,7 +391,7 @@ def load_plant(config: PlantConfig = PlantConfig(), xml: str | None = None) -> P
     substeps(config.control_dt, config.physics_dt)
     ids = _find_ids(m)
     geometry = _measure_geometry(m, ids, config)
-    return Plant(mj_model=m, mjx_model=mjx.put_model(m, impl=config.impl), config=config,
+    return Plant(host=HostModel(m), mjx_model=mjx.put_model(m, impl=config.impl), config=config,
                  ids=ids, geometry=geometry)
 
 

@@ -202,6 +202,22 @@ def test_jit_plan_control_to_host(problem, caplog):
         np.testing.assert_array_equal(np.asarray(info_a.costs), np.asarray(info_b.costs))
 
 
+def test_jit_plan_compiles_once_per_config(problem, caplog):
+    """Asking again for an equal config's plan (a timing run after a closed loop, a second
+    ``eval`` in one process) gives the function already compiled; a different config
+    gets its own."""
+    base, guard, task, x0 = problem
+    first = mppi.jit_plan(controller_config("dualguard", base))
+    first(mppi.init(controller_config("dualguard", base), jax.random.PRNGKey(0)), x0, guard, task)
+    again = controller_config("dualguard", base)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        mppi.jit_plan(again)(mppi.init(again, jax.random.PRNGKey(1)), x0, guard, task)
+    assert not [r for r in caplog.records if "Compiling" in r.getMessage()], "an equal config compiled again"
+    assert mppi.jit_plan(again) is first
+    assert mppi.jit_plan(again.with_(samples=again.samples + 1)) is not first
+    assert mppi.jit_plan(again, control_to_host=True) is not first
+
+
 def test_timed_plan_chains_the_state(problem):
     """The timing harness calls a plan as a controller does: from the state the last call
     returned, reading ``u`` on the host."""

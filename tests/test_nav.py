@@ -3,6 +3,7 @@
 import hashlib
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -192,6 +193,27 @@ def test_episodes_end_on_a_crash_or_at_the_goal():
     inside = np.hypot(trajectory[1:, 0], trajectory[1:, 1]) <= 0.5
     assert inside[steps[0] - 1] and np.all(trajectory[steps[0]:] == trajectory[steps[0]])
     np.testing.assert_array_equal(np.asarray(out.interventions), 0)
+
+
+def test_a_large_batch_of_episodes_runs_the_planner_for_its_size():
+    """``run_episodes`` gives its planner ``MPPIConfig.for_batch`` of the episodes, as the
+    racing closed loop does: BATCH_CARS_FOR_WARPS DualGuard episodes trace the rollout
+    kernel at 32 samples per program (two programs for 64 samples), one episode at 16."""
+    from dualguard import controllers, mppi, nav
+    from dualguard.grid import ValueGrid
+    from tests.jaxprs import pallas_grids
+
+    world = nav.NavWorld(np.array([[0.0, 0.0, 0.5]]), 5.0, "one disc")
+    spec = nav.grid_spec(world, (11, 11, 8))
+    guard = ValueGrid.from_values(spec, np.ones(spec.shape))
+    base = mppi.MPPIConfig(model=nav.default_model(), samples=64, horizon=4, noise_std=(1.0,),
+                           backend="pallas_interpret", filter_threshold=0.1)
+    cfg = controllers.controller_config("dualguard", base)
+    for episodes, grid in ((mppi.BATCH_CARS_FOR_WARPS, (mppi.BATCH_CARS_FOR_WARPS, 2)), (1, (4,))):
+        starts, goals = np.zeros((episodes, 3), np.float32), np.ones((episodes, 2), np.float32)
+        keys = jax.random.split(jax.random.PRNGKey(0), episodes)
+        traced = nav.run_batch.trace(cfg, 3, 0.1, False, starts, goals, keys, guard, world.task((0.0, 0.0)))
+        assert pallas_grids(traced.jaxpr.jaxpr) == [grid], episodes
 
 
 def test_too_cluttered_an_arena_names_what_it_was_built_from(cache):

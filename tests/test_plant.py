@@ -235,6 +235,26 @@ def test_batch_shapes_and_compile_once(plant, batch_reset, rollout, traces, scen
     assert np.asarray(jax.vmap(P.healthy, in_axes=(None, 0))(plant, final)).all()
 
 
+def test_two_loads_of_one_model_compile_once(plant):
+    """Plants are keyed by their model's saved bytes, not by the ``MjModel`` object: a
+    second load of the same MJCF reuses what the first compiled (a second ``eval`` in one
+    process), and a different model compiles its own."""
+    from models import model_path
+
+    calls = []
+    mass = jax.jit(_count_traces(lambda p: p.mjx_model.body_mass.sum(), calls))
+    mass(plant)
+    again = P.load_plant()
+    np.testing.assert_array_equal(np.asarray(mass(again)), np.asarray(mass(plant)))
+    assert len(calls) == 1
+    assert again.host == plant.host and hash(again.host) == hash(plant.host) and again.mj_model is not plant.mj_model
+    ballast = '<worldbody><body name="ballast" pos="5 5 1"><geom type="sphere" size="0.05" mass="1"/></body>'
+    other = P.load_plant(xml=model_path("rc_car.xml").read_text().replace("<worldbody>", ballast, 1))
+    assert other.host != plant.host
+    assert float(mass(other)) == pytest.approx(float(mass(plant)) + 1.0)
+    assert len(calls) == 2
+
+
 def test_partial_jit_step_matches_pytree_plant(plant, scenario):
     """``jit(partial(step, plant))`` (model as constants) agrees with the pytree path."""
     calls = []

@@ -12,6 +12,7 @@ import pytest
 
 from dualguard.track import load_track, project, signed_distance
 from sim import closed_loop, env as env_lib, events, plant as plant_lib
+from tests.jaxprs import pallas_grids
 
 LOOKAHEAD = 0.5
 
@@ -144,17 +145,8 @@ def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_
     cars = mppi.BATCH_CARS_FOR_WARPS
     batch, keys, (env, guard, task) = closed_loop.mesh_placement(
         jax.devices()[:1], jax.random.split(jax.random.PRNGKey(0), cars), (env, setup.guard, setup.task))
-    grids = []
-
-    def walk(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "pallas_call":
-                grids.append(eqn.params["grid_mapping"].grid)
-            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-                walk(sub)
-
-    walk(closed_loop.run_placed.trace(cfg, 3, batch, env, guard, task, keys, None).jaxpr.jaxpr)
-    assert cfg.program_samples == 16 and grids == [(cars, 2)]
+    traced = closed_loop.run_placed.trace(cfg, 3, batch, env, guard, task, keys, None)
+    assert cfg.program_samples == 16 and pallas_grids(traced.jaxpr.jaxpr) == [(cars, 2)]
 
 
 @pytest.mark.slow

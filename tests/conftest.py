@@ -1,5 +1,6 @@
 """Test configuration: JAX on the CPU unless ``JAX_PLATFORMS`` says otherwise (``cuda`` runs
-the compiled Pallas kernel in tests/test_mppi.py), deterministic hypothesis runs."""
+the compiled Pallas kernel in tests/test_mppi.py), deterministic hypothesis runs, and the
+number of pytest-xdist workers ``-n auto`` (pyproject's default) starts."""
 
 import os
 
@@ -9,3 +10,16 @@ from hypothesis import settings  # noqa: E402
 
 settings.register_profile("ci", max_examples=40, deadline=None, derandomize=True)
 settings.load_profile("ci")
+
+
+MAX_WORKERS = 4  # each worker compiles its own MJX loops, a few GB of memory at their peak
+
+
+def pytest_xdist_auto_num_workers(config):
+    """Workers for ``-n auto``: one per core this process may use, at most MAX_WORKERS;
+    none (everything in this process) when the tests run on a GPU, which a second JAX
+    process could not share (each takes most of its memory)."""
+    if set(os.environ["JAX_PLATFORMS"].split(",")) - {"cpu"}:
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, cores))

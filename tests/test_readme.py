@@ -1,6 +1,7 @@
 """README's two set-up commands stay true: CI runs README's test command, and the main
 job's command names a real subcommand with defaults."""
 
+import os
 import pathlib
 import re
 
@@ -48,3 +49,14 @@ def test_the_library_example_runs():
     lo, hi = config.model.control_bounds()
     assert u.shape == (2,) and np.all(np.isfinite(u)) and np.all((u >= lo) & (u <= hi))
     assert scope["info"].costs.shape == (config.samples,)
+
+
+def test_the_suite_takes_a_worker_a_core_on_the_cpu_and_none_on_a_gpu(monkeypatch):
+    """``-n auto`` (pyproject's addopts) asks tests/conftest.py how many workers to start."""
+    from tests.conftest import MAX_WORKERS, pytest_xdist_auto_num_workers
+
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    assert 1 <= pytest_xdist_auto_num_workers(None) <= min(MAX_WORKERS, os.cpu_count())
+    for gpu in ("cuda", "cuda,cpu", "gpu"):
+        monkeypatch.setenv("JAX_PLATFORMS", gpu)
+        assert pytest_xdist_auto_num_workers(None) == 0, gpu

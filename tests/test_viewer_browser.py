@@ -155,7 +155,10 @@ def test_live_page_holds_track_car_and_rollouts(live_viewer, live_page):
     wait_until(lambda: "running" in live_page.inner_text("[data-dg=status]"), 10, "the status to say running")
     assert live_page.inner_text("[data-dg=controller]") == "DualGuard MPPI"
     assert_not_blank(pixels(live_page))
-    assert live_viewer.renderer.stats().updates_per_s > 0, "the scene keeps updating with a browser connected"
+    # The rate spans the last RATE_WINDOW_S: on a loaded machine (the other test workers
+    # compiling) two updates may take a while to fall inside it, so wait for them.
+    wait_until(lambda: live_viewer.renderer.stats().updates_per_s > 0, 20,
+               "the scene to keep updating with a browser connected")
     assert not live_page.errors
 
 

@@ -515,7 +515,7 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False):
     return _jitted_plan(config, default_device() if control_to_host else None)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=32)  # bounded: each entry keeps its compiled executables alive
 def _jitted_plan(config: MPPIConfig, host_device):
     options = {} if host_device is None else control_to_host_options(host_device)
     return jax.jit(functools.partial(plan, config), compiler_options=PER_CALL_COMPILER_OPTIONS, **options)

@@ -21,6 +21,7 @@ def _rows(capsys):
     return [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
 
 
+@pytest.mark.slow
 def test_bench_planner_json(cache, capsys):
     assert main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                  "--controllers", "obs_penalty,dualguard", "--samples", "8", "16", "--horizons", "4",
@@ -195,6 +196,7 @@ def test_bench_brt_json(cache, capsys):
     assert row["seconds"] > 0 and row["cold_seconds"] > 0
 
 
+@pytest.mark.slow
 def test_bench_sim_json(cache, capsys):
     """Physics alone: one row, and no BRT built or read for it. The constant command
     drives both cars off the oval within about 100 of the 400 steps: the loop stops
@@ -261,6 +263,7 @@ def test_bench_sim_times_planner_runs_as_physics_runs(early_end):
     assert 0 < row["compile_seconds"] < row["first_call_seconds"] and row["seconds"] < row["first_call_seconds"]
 
 
+@pytest.mark.slow
 def test_bench_sim_prints_a_table_without_json(cache, capsys):
     assert main(["bench", "sim", "--track", "oval", "--planners", "none", "--cars", "2", "--steps", "2",
                  "--repeats", "1"]) == 0

@@ -155,6 +155,7 @@ def test_model_has_four_tyre_ground_contacts(plant):
     assert (g.chassis[1] - g.chassis[0], g.chassis[3] - g.chassis[2]) == pytest.approx((0.34, 0.19))
 
 
+@pytest.mark.slow
 def test_mjx_matches_c_mujoco(plant, scenario):
     for i in range(3):
         d = _c_start(plant, SCENARIO_POSES[i], SCENARIO_SPEEDS[i])

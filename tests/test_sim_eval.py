@@ -178,6 +178,7 @@ def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves
     assert float(final.laps.distance[1]) > 3.0  # it drove on (at 0.7 m/s at least), not merely slowly
 
 
+@pytest.mark.slow
 def test_eval_writes_every_file_with_the_right_columns(tmp_path, monkeypatch, capsys):
     from tools.cli import main
 

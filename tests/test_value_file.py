@@ -1,8 +1,14 @@
 """Value files: round trip, fingerprints, stale and corrupted files, external grids, the cache."""
 
+import functools
 import hashlib
 import json
 import math
+import os
+import pathlib
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -222,3 +228,46 @@ def test_a_member_of_the_wrong_type_is_an_unreadable_file(tmp_path, member, payl
     np.savez(bad, **dict(arrays, **{member: np.array(payload)}))
     with pytest.raises(ValueError, match=f"{bad}: not a readable dualguard value file"):
         load_value_file(bad)
+
+
+BUILD_ONCE = r"""
+import math, os, sys, time
+import numpy as np
+from dualguard.cache import cached_value_file
+from dualguard.grid import GridSpec, ValueGrid
+
+builds, messages = sys.argv[1:]
+spec = GridSpec.from_bounds((-1, -1, -math.pi), (1, 1, math.pi), (9, 7, 8), (False, False, True))
+
+def log(message):
+    with open(messages, "a") as f:
+        f.write(message + "\n")
+
+def build():  # holds on until another process says it waits (at most 60 s)
+    with open(builds, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    deadline = time.monotonic() + 60
+    while "waiting" not in open(messages).read() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return ValueGrid.from_values(spec, np.zeros(spec.shape)), {}
+
+print(cached_value_file("t", {"recipe": "shared"}, build, log=log).fingerprint)
+"""
+
+
+def test_two_processes_asking_for_one_missing_file_build_it_once(tmp_path):
+    """A second process asking while the first builds waits for that file and loads it."""
+    builds, messages = tmp_path / "builds.txt", tmp_path / "messages.txt"
+    messages.touch()
+    env = dict(os.environ, DUALGUARD_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
+    run = functools.partial(subprocess.Popen, [sys.executable, "-c", BUILD_ONCE, str(builds), str(messages)],
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=pathlib.Path(__file__).parents[1])
+    first = run()
+    deadline = time.monotonic() + 120
+    while not (builds.exists() and builds.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    second = run()
+    outputs = [p.communicate(timeout=180)[0].split() for p in (first, second)]
+    assert builds.read_text().split() == [str(first.pid)]
+    assert messages.read_text().startswith("waiting for another process building")
+    assert outputs[0] == outputs[1] and len(outputs[0][0]) == 16

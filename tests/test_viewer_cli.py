@@ -22,6 +22,7 @@ def _measure(capsys, **options) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_measure_mode_prints_rates_and_shuts_down(capsys):
     before = set(threading.enumerate())
     report = _measure(capsys, samples=64, horizon=20, controller="brt_penalty")

@@ -3,6 +3,7 @@ a failure at the right place, the closed loop compiles once, and `eval` writes i
 
 import csv
 import json
+import logging
 import math
 
 import jax
@@ -117,17 +118,21 @@ def oval_setup():
     return racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
 
 
-def test_closed_loop_compiles_once_per_config(oval_env, oval_setup):
+def test_closed_loop_compiles_once_per_config(oval_env, oval_setup, caplog):
     from dualguard import controllers
 
     track, env = oval_env
     setup = oval_setup
     cfg = controllers.controller_config("dualguard", setup.base_config.with_(samples=16, horizon=8, record=False))
-    before = closed_loop.run_placed._cache_size()
+    sizes = [closed_loop.run_placed._cache_size()]
     for seed in (0, 1):
-        final, records = closed_loop.run(cfg, env, setup.guard, setup.task, jax.random.split(jax.random.PRNGKey(seed), 2),
-                                         30)
-    assert closed_loop.run_placed._cache_size() == before + 1
+        with jax.log_compiles(seed > 0), caplog.at_level(logging.WARNING):
+            final, records = closed_loop.run(cfg, env, setup.guard, setup.task,
+                                             jax.random.split(jax.random.PRNGKey(seed), 2), 30)
+        sizes.append(closed_loop.run_placed._cache_size())
+    # the first run compiles the loop (unless a test before it in this process did), the second reuses it
+    assert sizes[1] >= 1 and sizes[1] - sizes[0] <= 1 and sizes[2] == sizes[1]
+    assert not [r for r in caplog.records if "Compiling" in r.getMessage() and "run_placed" in r.getMessage()]
     assert records.state.shape == (2, 30, 4) and records.mismatch.shape == (2, 30, 3)
     assert np.all(np.isfinite(np.asarray(records.state)))
 

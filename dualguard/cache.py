@@ -65,12 +65,12 @@ def cached_value_file(name: str, recipe: dict, build: Callable[[], tuple[ValueGr
     fp = fingerprint(recipe)
     explicit = path is not None
     path = pathlib.Path(path) if explicit else cached_path(name, recipe)
-    found = _reusable(path, fp, explicit, rebuild, log)
+    found = _reusable(path, fp, explicit, rebuild, log)  # no lock: reading a cached file writes nothing
     if found is not None:
         return found
     with contextlib.nullcontext() if explicit else _build_lock(path, log):
-        if not explicit and not rebuild:
-            found = _reusable(path, fp, explicit, rebuild, log=lambda message: None)  # built while we waited?
+        if not explicit and not rebuild:  # another process may have built it while we waited
+            found = _reusable(path, fp, explicit=False, rebuild=False, log=lambda message: None)
             if found is not None:
                 return found
         grid, info = build()

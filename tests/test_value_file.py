@@ -231,7 +231,7 @@ def test_a_member_of_the_wrong_type_is_an_unreadable_file(tmp_path, member, payl
 
 
 BUILD_ONCE = r"""
-import math, os, sys, time
+import math, os, pathlib, sys, time
 import numpy as np
 from dualguard.cache import cached_value_file
 from dualguard.grid import GridSpec, ValueGrid
@@ -247,7 +247,7 @@ def build():  # holds on until another process says it waits (at most 60 s)
     with open(builds, "a") as f:
         f.write(f"{os.getpid()}\n")
     deadline = time.monotonic() + 60
-    while "waiting" not in open(messages).read() and time.monotonic() < deadline:
+    while "waiting" not in pathlib.Path(messages).read_text() and time.monotonic() < deadline:
         time.sleep(0.05)
     return ValueGrid.from_values(spec, np.zeros(spec.shape)), {}
 

@@ -15,8 +15,8 @@ import tyro
 from dualguard import controllers, mppi
 from dualguard.track import load_track
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
-from tools.common import (CommandError, check_brt_grid, device_description, dumps, pin_cores, print_table,
-                          refuse_options, size_xla_cpu_pool)
+from tools.common import (CommandError, ask_cpu_devices, check_brt_grid, device_description, dumps, first_devices,
+                          pin_cores, print_table, refuse_options, size_xla_cpu_pool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +60,8 @@ class PlannerBench:
     """Pin the process to this many CPU cores (0: all). XLA sizes its CPU thread pool from the cores it may use; at K = 1000 one thread beats two on a 2-core machine, as a planner pinned to a core of a robot's computer would run."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
+    sample_devices: int = 1
+    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core of the 2-core machine: each rolls out its share on its own core. Rows say `sample_devices`."""
 
     def run(self) -> int:
         _at_least("--samples", self.samples)
@@ -76,15 +78,20 @@ class PlannerBench:
             raise CommandError("give --cpu-cores or --xla-cpu-threads, not both")
         if self.cpu_cores:
             pin_cores(self.cpu_cores)
+        _check_sample_devices(self.sample_devices, self.samples, self.backends)
+        ask_cpu_devices(self.sample_devices)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
+        split = first_devices(self.sample_devices)
         names = controllers.parse_controllers(self.controllers)
-        backends = self.backends or (("scan", "pallas") if jax.default_backend() == "gpu" else ("scan",))
+        backends = self.backends or (("scan", "pallas") if jax.default_backend() == "gpu" and not split else ("scan",))
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
             _check_backend("--backends", b)
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
+        placed = functools.partial(mppi.replicate, sample_devices=split) if split else (lambda tree: tree)
+        placed_args = placed((x0, guard, task))
         dev = device_description()
         rows = []
         from tqdm.auto import tqdm
@@ -104,12 +111,14 @@ class PlannerBench:
                 resolved[name, block] = cfg.program_samples
                 executable = (name, block, graphs, wait == "pinned")
                 if executable not in steps:
-                    steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned")
-                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], state, (x0, guard, task),
+                    steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
+                                                       sample_devices=split)
+                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], placed(state), placed_args,
                                                                _WAITS[wait])
                 if self.inner_steps and (name, block) not in chains:
-                    chained = _chained_plans(cfg, guard, task, x0, self.inner_steps)
-                    chains[name, block] = lambda chained=chained, state=state: jax.block_until_ready(chained(state))
+                    chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
+                    chains[name, block] = (lambda chained=chained, state=placed(state):
+                                           jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
             per_call = time_interleaved(calls, self.repeats)
             per_chain = time_interleaved(chains, chain_repeats)
@@ -117,7 +126,8 @@ class PlannerBench:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
                        "block": resolved[name, block] if kernel else None, "cuda_graphs": graphs, "wait": wait,
                        "record": self.record, "cpu_cores": dev["cpu_count"],
-                       "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"], "platform": dev["backend"],
+                       "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
+                       "sample_devices": self.sample_devices, "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, "filter_threshold": base.filter_threshold,
                        **summarize_ms(per_call[name, block, graphs, wait]), "inner_steps": self.inner_steps}
                 if (name, block) in per_chain:
@@ -143,6 +153,20 @@ def _at_least(option: str, values: tuple[int, ...], low: int = 1) -> None:
             raise CommandError(f"{option} must be at least {low}, got {v}")
 
 
+def _check_sample_devices(n: int, samples: tuple[int, ...], backends: tuple[str, ...]) -> None:
+    """Refuses (one line, before JAX starts) a ``--sample-devices`` the runs cannot use."""
+    if n < 1:
+        raise CommandError(f"--sample-devices must be at least 1, got {n}")
+    if n == 1:
+        return
+    for b in backends:
+        if b != "scan":
+            raise CommandError(f"--sample-devices splits the scan rollout; --backends {b} runs on one device")
+    for k in samples:
+        if k % n:
+            raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
+
+
 def _check_blocks(blocks: tuple[int, ...]) -> None:
     """Refuses (one line) a ``--blocks`` value that is not a power of two."""
     for b in blocks:
@@ -164,12 +188,16 @@ def _some(option: str, values: tuple) -> None:
         raise CommandError(f"{option} needs at least one value")
 
 
-def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False):
+def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False, sample_devices=None):
     """The plan called once per step: `mppi.jit_plan`, or jitted with XLA's default options
     (the whole plan as one CUDA graph on a GPU); the control in pinned host memory with
-    ``control_to_host``."""
+    ``control_to_host``; the samples split over ``sample_devices`` when given."""
     if not cuda_graphs:
-        return mppi.jit_plan(cfg, control_to_host)
+        return mppi.jit_plan(cfg, control_to_host, sample_devices)
+    if sample_devices:
+        split = mppi.sample_split(sample_devices, cfg.samples)
+        return jax.jit(functools.partial(mppi.plan, cfg, sample_sharding=split),
+                       **mppi.replicated_options(split.mesh, control_to_host))
     options = mppi.control_to_host_options() if control_to_host else {}
     return jax.jit(functools.partial(mppi.plan, cfg), **options)
 
@@ -183,23 +211,29 @@ _WAITS = {
 }
 
 
-def _chained_plans(cfg, guard, task, x0, steps: int):
-    """``steps`` planner calls in one jitted scan (the state carried), as in a closed loop.
+def _chained_plans(cfg, guard, task, x0, steps: int, sample_devices=None):
+    """``steps`` planner calls in one jitted scan (the state carried), as in a closed loop;
+    the samples split over ``sample_devices`` when given.
 
     Each step keeps what :func:`sim.closed_loop.control_step` records of the plan (the
     control, the output-filter flag and the fraction of filtered sample steps), so XLA
     cannot drop work the closed loop pays for.
     """
+    split = mppi.sample_split(sample_devices, cfg.samples) if sample_devices else None
 
-    @jax.jit
-    def run(state):
+    def chain(state, x0, guard, task):
         def body(st, _):
-            st, u, info = mppi.plan(cfg, st, x0, guard, task)
+            st, u, info = mppi.plan(cfg, st, x0, guard, task, sample_sharding=split)
             return st, (u, info.output_filtered, info.filter_fraction)
 
         return jax.lax.scan(body, state, None, length=steps)
 
-    return run
+    if split is None:
+        return jax.jit(lambda state: chain(state, x0, guard, task))
+    replicated = jax.sharding.NamedSharding(split.mesh, jax.sharding.PartitionSpec())
+    jitted = jax.jit(chain, in_shardings=replicated, out_shardings=replicated)
+    args = mppi.replicate((x0, guard, task), sample_devices)
+    return lambda state: jitted(state, *args)
 
 
 def _planner_setup(task_name: str, track: str, resolution: float = 0.05, headings: int = 64):

@@ -173,6 +173,34 @@ def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
                 pass
 
 
+def ask_cpu_devices(n: int, option: str = "--sample-devices") -> None:
+    """Has JAX start its CPU as ``n`` devices (one by default), so that ``n`` of them can
+    share one car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX
+    starts. The rest of the run keeps using the first device unless told otherwise."""
+    import jax
+
+    if n < 1:
+        raise CommandError(f"{option} must be at least 1, got {n}")
+    if n == 1:
+        return
+    if jax._src.xla_bridge.backends_are_initialized():
+        raise CommandError(f"{option} must take effect before JAX starts; it started already")
+    jax.config.update("jax_num_cpu_devices", max(n, jax.config.jax_num_cpu_devices))
+
+
+def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:
+    """The first ``n`` devices of JAX's default platform (``None`` for one: the plan's own
+    placement), or a CommandError when fewer are visible."""
+    import jax
+
+    if n == 1:
+        return None
+    visible = jax.devices()
+    if len(visible) < n:
+        raise CommandError(f"{option} {n}: only {len(visible)} {jax.default_backend()} device(s) visible")
+    return tuple(visible[:n])
+
+
 def _cpu_count() -> int:
     try:
         return len(os.sched_getaffinity(0))

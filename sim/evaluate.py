@@ -105,8 +105,16 @@ class EvalResult:
     planner: mppi.MPPIConfig  # the settings every controller was built from (threshold, K, H, backend)
 
 
-def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool = True) -> EvalResult:
-    """Runs the evaluation; see the module docstring."""
+def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool = True, loop_devices=None,
+             sample_devices=None) -> EvalResult:
+    """Runs the evaluation; see the module docstring.
+
+    Args:
+        loop_devices: the devices the closed loop's batch is spread over (default: every
+            visible device, :func:`sim.closed_loop.run`).
+        sample_devices: the devices each timed planner splits its samples over
+            (``mppi.jit_plan``'s ``sample_devices``; default: one).
+    """
     setup = racing.load_setup(cfg.track, cfg.brt, log=log)
     setup = dataclasses.replace(setup, task=dataclasses.replace(setup.task, k_c=cfg.k_c))
     threshold = setup.base_config.filter_threshold if cfg.threshold is None else cfg.threshold
@@ -128,7 +136,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
             *[mppi.Switches.of(controllers.controller_config(name, base)) for name in group])
         keys = jnp.tile(episode_keys, (len(group), 1))
         log(f"  compiling and running {', '.join(group)}...")
-        out = closed_loop.run(capable, env, setup.guard, setup.task, keys, env.max_steps, switches)
+        out = closed_loop.run(capable, env, setup.guard, setup.task, keys, env.max_steps, switches, loop_devices)
         out = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(out))
         for i, name in enumerate(group):
             runs[name] = jax.tree_util.tree_map(lambda a: a[i * n:(i + 1) * n], out)
@@ -136,9 +144,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
     log("  timing each planner for one car...")
     timing = plan_latencies({name: controllers.controller_config(name, base) for name in names}, setup.guard,
                             setup.task, jnp.asarray(setup.track.start_pose, jnp.float32), cfg.timing_repeats,
-                            progress)
+                            progress, sample_devices)
     details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
+    summary["comp_time_devices"] = len(sample_devices) if sample_devices else 1
     return EvalResult(cfg, summary, details, setup, base)
 
 

@@ -85,6 +85,8 @@ def table_text(summary: dict, samples: int, horizon: int) -> str:
         ratio = rows["dualguard"]["comp_time_ms"] / rows["obs_penalty"]["comp_time_ms"]
         lines.append(f"CompTime DualGuard / obstacle penalty: {ratio:.2f}x" + (
             f" (paper: {PAPER['comp_time_ratio_dualguard_to_obs_penalty']:.2f}x)" if paper_setting else ""))
+    if summary.get("comp_time_devices", 1) > 1:
+        lines.append(f"CompTime: each planner's samples split over {summary['comp_time_devices']} devices.")
     ref = summary["rel_cost_reference"]
     paired = ", ".join(f"{n} {row['rel_cost_episodes']}" for n, row in rows.items())
     lines.append(f"RelCost: cost normalised to {ref}, each controller over the episodes both it and {ref} "

@@ -37,22 +37,25 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
 
 
 def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats: int,
-                   progress: bool = False) -> dict[str, dict]:
+                   progress: bool = False, sample_devices=None) -> dict[str, dict]:
     """:func:`summarize_ms` per named planner of one call for one car at ``x0 (nx,)`` as a
     car's controller makes it (:class:`ChainedPlan`): the plan without ``record`` (a
     controller keeps no sample trajectories), each call from the state the last one
     returned, from the call until ``u`` is read on the host
-    (``mppi.jit_plan(..., control_to_host=True)``). Each is compiled first, then all are
-    timed in turn (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
+    (``mppi.jit_plan(..., control_to_host=True)``), its samples split over
+    ``sample_devices`` when given. Each is compiled first, then all are timed in turn
+    (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
     from tqdm.auto import tqdm
 
-    x0 = jnp.asarray(x0)
+    args = (jnp.asarray(x0), guard, task)
+    place = (lambda tree: mppi.replicate(tree, sample_devices)) if sample_devices else (lambda tree: tree)
+    args = place(args)
     calls = {}
     for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
                              leave=False):
         config = config.with_(record=False)
-        calls[name] = ChainedPlan(mppi.jit_plan(config, control_to_host=True), mppi.init(config, jax.random.PRNGKey(0)),
-                                  (x0, guard, task), read_control)
+        calls[name] = ChainedPlan(mppi.jit_plan(config, control_to_host=True, sample_devices=sample_devices),
+                                  place(mppi.init(config, jax.random.PRNGKey(0))), args, read_control)
         calls[name]()
     return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
 

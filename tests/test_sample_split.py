@@ -1,7 +1,8 @@
-"""One car's samples split over several devices give the one-device plan.
+"""One car's samples split over several devices give the one-device plan, and the
+commands that time it (`bench planner`, `eval`) take it.
 
-JAX fixes its CPU device count at start-up, so the split runs in a fresh process started
-with two CPU devices (``jax_num_cpu_devices``).
+JAX fixes its CPU device count at start-up, so the split runs in a fresh process, which
+the first command with ``--sample-devices 2`` starts with two CPU devices.
 """
 
 import json
@@ -21,15 +22,21 @@ from tools.cli import main
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def fresh_env(tmp_path_factory):
-    """The environment of a fresh CPU process, with a BRT cache this file's runs share."""
-    return dict(os.environ, JAX_PLATFORMS="cpu", DUALGUARD_CACHE=str(tmp_path_factory.mktemp("cache")))
-
+# One fresh process: `eval` and `bench planner` with --sample-devices 2 first (the first
+# starts JAX's CPU as two devices, the second finds them), then the plans compared.
 SCRIPT = r"""
-import json, sys
+import contextlib, io, json, sys
+out_dir = sys.argv[1]
+from tools.cli import main
+eval_code = main(["eval", "--track", "oval", "--controllers", "dualguard", "--episodes", "1", "--laps", "1",
+                  "--samples", "16", "--horizon", "8", "--time-limit", "0.2", "--resolution", "0.2", "--headings", "16",
+                  "--sample-devices", "2", "--out", out_dir])
+bench_out = io.StringIO()
+with contextlib.redirect_stdout(bench_out):
+    bench_code = main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
+                       "--controllers", "obs_penalty,dualguard", "--samples", "16", "--horizons", "4",
+                       "--repeats", "2", "--inner-steps", "2", "--sample-devices", "2"])
 import jax
-jax.config.update("jax_num_cpu_devices", 2)
 import numpy as np
 from dualguard import controllers, mppi, racing
 
@@ -37,7 +44,8 @@ setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.2, headings=16
 base = setup.base_config.with_(samples=64, horizon=8, record=False)
 x0 = jax.numpy.asarray(setup.track.start_pose, jax.numpy.float32)
 two = tuple(jax.devices()[:2])
-out = {"devices": len(jax.devices())}
+out = {"devices": len(jax.devices()), "eval_code": eval_code, "bench_code": bench_code,
+       "bench_rows": [json.loads(line) for line in bench_out.getvalue().splitlines() if line.startswith("{")]}
 for name in ("obs_penalty", "shield_mppi", "dualguard"):
     cfg = controllers.controller_config(name, base)
     one_step, split_step = mppi.jit_plan(cfg), mppi.jit_plan(cfg, control_to_host=True, sample_devices=two)
@@ -55,7 +63,7 @@ for name in ("obs_penalty", "shield_mppi", "dualguard"):
                  "nominal_diff": float(np.abs(np.asarray(a.nominal) - np.asarray(b.nominal)).max()),
                  "u_devices": len(u_b.sharding.device_set), "u_memory": u_b.sharding.memory_kind,
                  "state_devices": len(b.nominal.sharding.device_set),
-                 "half_rows": f"f32[32,8" in hlo or f"f32[32]" in hlo, "all_reduce": "all-reduce" in hlo}
+                 "half_rows": "f32[32,8" in hlo or "f32[32]" in hlo, "all_reduce": "all-reduce" in hlo}
 try:
     mppi.jit_plan(base.with_(samples=63), sample_devices=two)
 except ValueError as err:
@@ -64,16 +72,24 @@ print(json.dumps(out))
 """
 
 
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    """The fresh process's findings, and its eval's output folder."""
+    tmp = tmp_path_factory.mktemp("split")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", DUALGUARD_CACHE=str(tmp / "cache"))
+    done = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp / "eval")], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1]), tmp / "eval"
+
+
 @pytest.mark.slow
-def test_two_devices_plan_as_one(fresh_env):
+def test_two_devices_plan_as_one(two_devices):
     """Each device rolls out half of the samples (its program holds 32-row arrays of the 64
     samples, and the update is all-reduced), yet the controls, every sample's cost and the
     warm start equal the one-device plan's over three chained calls, to the rounding of
     the sums over samples."""
-    done = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=fresh_env, capture_output=True, text=True,
-                          timeout=900)
-    assert done.returncode == 0, done.stderr[-3000:]
-    out = json.loads(done.stdout.strip().splitlines()[-1])
+    out, _ = two_devices
     assert out["devices"] == 2
     for name in ("obs_penalty", "shield_mppi", "dualguard"):
         r = out[name]
@@ -81,6 +97,31 @@ def test_two_devices_plan_as_one(fresh_env):
         assert r["u_diff"] <= 1e-5 and r["nominal_diff"] <= 1e-5 and r["cost_diff"] <= 1e-4, (name, r)
         assert r["u_devices"] == 2 and r["state_devices"] == 2 and r["u_memory"] == "pinned_host", (name, r)
     assert out["uneven"] == "63 samples do not split evenly over 2 devices"
+
+
+@pytest.mark.slow
+def test_eval_times_the_split_planner_and_loops_on_one_device(two_devices):
+    """`eval --sample-devices 2` starts the CPU as two devices, times the planners split
+    over both and runs the closed loop on the one device it has without the option; the
+    summary and the table say so."""
+    out, folder = two_devices
+    assert out["eval_code"] == 0
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["comp_time_devices"] == 2 and summary["controllers"]["dualguard"]["comp_time_ms"] > 0
+    config = summary["config"]
+    assert config["closed_loop_devices"] == 1 and config["device"]["device_count"] == 2
+    assert config["options"]["sample_devices"] == 2
+
+
+@pytest.mark.slow
+def test_bench_planner_times_the_split_planner(two_devices):
+    """`bench planner --sample-devices 2` in a process whose JAX has two CPU devices already
+    (rows say so)."""
+    out, _ = two_devices
+    assert out["bench_code"] == 0
+    rows = out["bench_rows"]
+    assert [(r["controller"], r["sample_devices"]) for r in rows] == [("obs_penalty", 2), ("dualguard", 2)]
+    assert all(r["median_ms"] > 0 and r["device_ms"] > 0 for r in rows)
 
 
 def test_sample_split_refuses_bad_device_lists():
@@ -94,32 +135,29 @@ def test_sample_split_refuses_bad_device_lists():
         mppi.jit_plan(base.with_(backend="pallas_interpret"), sample_devices=(cpu,))
 
 
-def test_bench_planner_splits_the_samples_in_a_fresh_process(fresh_env):
-    """`bench planner --sample-devices 2` starts JAX's CPU as two devices and times the
-    split plan (rows say so)."""
-    bench = [sys.executable, "-m", "tools.cli", "bench", "planner", "--json", "--track", "oval", "--resolution", "0.2",
-             "--headings", "16", "--controllers", "obs_penalty,dualguard", "--samples", "16", "--horizons", "4",
-             "--repeats", "2", "--inner-steps", "2", "--sample-devices", "2"]
-    done = subprocess.run(bench, cwd=ROOT, env=fresh_env, capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0, done.stderr[-3000:]
-    rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
-    assert [(r["controller"], r["sample_devices"]) for r in rows] == [("obs_penalty", 2), ("dualguard", 2)]
-    assert all(r["median_ms"] > 0 and r["device_ms"] > 0 for r in rows)
-
-
 @pytest.mark.parametrize("args, message", [
-    (["--sample-devices", "2", "--samples", "15"], "--samples 15 does not split evenly over --sample-devices 2"),
-    (["--sample-devices", "2", "--backends", "pallas_interpret"], "--sample-devices splits the scan rollout"),
-    (["--sample-devices", "0"], "--sample-devices must be at least 1, got 0"),
+    (["bench", "planner", "--sample-devices", "2", "--samples", "15"],
+     "--samples 15 does not split evenly over --sample-devices 2"),
+    (["bench", "planner", "--sample-devices", "2", "--backends", "pallas_interpret"],
+     "--sample-devices splits the scan rollout; --backends pallas_interpret runs on one device"),
+    (["bench", "planner", "--sample-devices", "0"], "--sample-devices must be at least 1, got 0"),
+    (["eval", "--sample-devices", "2", "--samples", "999"],
+     "--samples 999 does not split evenly over --sample-devices 2"),
+    (["eval", "--sample-devices", "2", "--backend", "pallas"],
+     "--sample-devices splits the scan rollout; --backend pallas runs on one device"),
+    (["eval", "--sample-devices", "2", "--distributed"], "not with --distributed"),
+    (["eval", "--sample-devices", "0"], "--sample-devices must be at least 1, got 0"),
 ])
-def test_bench_planner_refuses_sample_devices_it_cannot_use(capsys, args, message):
-    """Refused in one line before JAX would have to start with more devices (so also in a
-    process where it already started)."""
-    assert main(["bench", "planner", *args]) == 2
+def test_commands_refuse_sample_devices_they_cannot_use(capsys, args, message):
+    """Refused in one line before any work (and before JAX would have to start with more
+    devices, so also in a process where it already started)."""
+    assert main(args) == 2
     assert message in capsys.readouterr().err
 
 
-def test_sample_devices_cannot_follow_the_start_of_jax(capsys):
+@pytest.mark.parametrize("command", [["bench", "planner"], ["eval"]])
+def test_sample_devices_cannot_follow_the_start_of_jax_with_fewer(capsys, command):
     jax.devices()
-    assert main(["bench", "planner", "--sample-devices", "2"]) == 2
-    assert "--sample-devices must take effect before JAX starts" in capsys.readouterr().err
+    assert main(command + ["--sample-devices", "2"]) == 2
+    assert ("--sample-devices must take effect before JAX starts; it started already, with 1 CPU device(s)"
+            in capsys.readouterr().err)

@@ -15,8 +15,8 @@ import tyro
 from dualguard import controllers, mppi
 from dualguard.track import load_track
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
-from tools.common import (CommandError, ask_cpu_devices, check_brt_grid, device_description, dumps, first_devices,
-                          pin_cores, print_table, refuse_options, size_xla_cpu_pool)
+from tools.common import (CommandError, ask_cpu_devices, check_brt_grid, check_sample_devices, device_description,
+                          dumps, first_devices, pin_cores, print_table, refuse_options, size_xla_cpu_pool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +78,7 @@ class PlannerBench:
             raise CommandError("give --cpu-cores or --xla-cpu-threads, not both")
         if self.cpu_cores:
             pin_cores(self.cpu_cores)
-        _check_sample_devices(self.sample_devices, self.samples, self.backends)
+        check_sample_devices(self.sample_devices, self.samples, self.backends, "--backends")
         ask_cpu_devices(self.sample_devices)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
@@ -151,20 +151,6 @@ def _at_least(option: str, values: tuple[int, ...], low: int = 1) -> None:
     for v in values:
         if v < low:
             raise CommandError(f"{option} must be at least {low}, got {v}")
-
-
-def _check_sample_devices(n: int, samples: tuple[int, ...], backends: tuple[str, ...]) -> None:
-    """Refuses (one line, before JAX starts) a ``--sample-devices`` the runs cannot use."""
-    if n < 1:
-        raise CommandError(f"--sample-devices must be at least 1, got {n}")
-    if n == 1:
-        return
-    for b in backends:
-        if b != "scan":
-            raise CommandError(f"--sample-devices splits the scan rollout; --backends {b} runs on one device")
-    for k in samples:
-        if k % n:
-            raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
 
 
 def _check_blocks(blocks: tuple[int, ...]) -> None:

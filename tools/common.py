@@ -8,6 +8,7 @@ import math
 import os
 import pathlib
 import platform
+import re
 import statistics
 import sys
 import tempfile
@@ -173,19 +174,52 @@ def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
                 pass
 
 
-def ask_cpu_devices(n: int, option: str = "--sample-devices") -> None:
-    """Has JAX start its CPU as ``n`` devices (one by default), so that ``n`` of them can
-    share one car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX
-    starts. The rest of the run keeps using the first device unless told otherwise."""
+def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
+    """Has JAX start its CPU as at least ``n`` devices, so that ``n`` of them can share one
+    car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX starts, unless
+    it started with ``n`` CPU devices or more.
+
+    Returns:
+        ``None`` for ``n == 1`` (nothing asked); else the CPU devices JAX would have had
+        without this (``jax_num_cpu_devices``, else XLA_FLAGS'
+        ``--xla_force_host_platform_device_count``, else 1; all of them if it had
+        started already): the ones the rest of the run keeps to.
+    """
     import jax
 
     if n < 1:
         raise CommandError(f"{option} must be at least 1, got {n}")
     if n == 1:
-        return
+        return None
     if jax._src.xla_bridge.backends_are_initialized():
-        raise CommandError(f"{option} must take effect before JAX starts; it started already")
-    jax.config.update("jax_num_cpu_devices", max(n, jax.config.jax_num_cpu_devices))
+        try:
+            started = len(jax.devices("cpu"))
+        except RuntimeError:  # JAX_PLATFORMS without the CPU
+            started = 0
+        if started < n:
+            raise CommandError(f"{option} must take effect before JAX starts; it started already, "
+                               f"with {started} CPU device(s)")
+        return started
+    asked = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    before = jax.config.jax_num_cpu_devices
+    before = before if before > 0 else int(asked.group(1)) if asked else 1
+    jax.config.update("jax_num_cpu_devices", max(n, before))
+    return before
+
+
+def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str], backend_option: str) -> None:
+    """Refuses (one line, before JAX starts) a ``--sample-devices`` that ``K`` in ``samples``
+    or a backend in ``backends`` (given by ``backend_option``) cannot use."""
+    if n < 1:
+        raise CommandError(f"--sample-devices must be at least 1, got {n}")
+    if n == 1:
+        return
+    for b in backends:
+        if b not in ("auto", "scan"):
+            raise CommandError(f"--sample-devices splits the scan rollout; {backend_option} {b} runs on one device")
+    for k in samples:
+        if k % n:
+            raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
 
 
 def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:

@@ -7,11 +7,12 @@ import datetime
 import pathlib
 import sys
 
-from dualguard import controllers, racing
+from dualguard import controllers, mppi, racing
 from dualguard.track import track_names
 from sim import evaluate, randomize, report
-from tools.common import (CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, device_description,
-                          named, parse_threshold, size_xla_cpu_pool, versions)
+from tools.common import (CommandError, ask_cpu_devices, bicycle_with_disturbance, check_brt_grid, check_sample_devices,
+                          check_writable, device_description, first_devices, named, parse_threshold,
+                          size_xla_cpu_pool, versions)
 
 # Library field names as the settings' errors name them, and the options that set them.
 OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
@@ -72,6 +73,8 @@ class EvalCommand:
     """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default), the process keeping all its cores. On the 2-core CPU one thread gives the lower CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
+    sample_devices: int = 1
+    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
 
     def config(self) -> evaluate.EvalConfig:
         """The evaluation these options describe; a bad option is a CommandError naming it."""
@@ -93,20 +96,24 @@ class EvalCommand:
             raise named(err, OPTION_NAMES) from None
 
     def run(self) -> int:
-        if self.distributed:
-            import jax
+        import jax
 
+        if self.distributed and self.sample_devices > 1:
+            raise CommandError("--sample-devices times the planners on one host's devices; not with --distributed")
+        check_sample_devices(self.sample_devices, (self.samples,), (self.backend,), "--backend")
+        if self.distributed:
             jax.distributed.initialize()
+        loop_cpu_devices = ask_cpu_devices(self.sample_devices)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
         cfg = self.config()
+        split, loop = self._devices(loop_cpu_devices, cfg.backend)
         out = self.out or pathlib.Path("results") / (
             f"eval-{pathlib.Path(self.track).stem}-{self.seed}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
         check_output_folder(out, self.force)
-        result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr))
+        result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr), loop_devices=loop,
+                                   sample_devices=split)
         if self.distributed:
-            import jax
-
             if jax.process_index() != 0:  # one writer: the others' files would replace its own
                 return 0
         options = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()}
@@ -123,12 +130,25 @@ class EvalCommand:
             "planner": {k: v for k, v in dataclasses.asdict(result.planner).items() if k != "model"},
             "model": result.planner.model.params(),
             "versions": versions(), "device": device_description(),
+            "closed_loop_devices": len(loop) if loop else len(jax.devices()),
             "created": datetime.datetime.now().isoformat(timespec="seconds"),
         }
         paths = report.write_outputs(result, out, provenance)
         print(report.table_text(result.summary, result.planner.samples, result.planner.horizon))
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
+
+    def _devices(self, loop_cpu_devices: int, backend: str) -> tuple:
+        """``(sample devices or None, closed-loop devices or None for every visible one)``."""
+        import jax
+
+        split = first_devices(self.sample_devices)
+        if split is None:
+            return None, None
+        if mppi.resolve_backend(backend) != "scan":
+            raise CommandError(f"--sample-devices splits the scan rollout; --backend {backend} resolves to "
+                               f"{mppi.resolve_backend(backend)} on this {jax.default_backend()}: pass --backend scan")
+        return split, (tuple(jax.devices()[:loop_cpu_devices]) if jax.default_backend() == "cpu" else None)
 
 
 def check_output_folder(out: pathlib.Path, force: bool) -> None:

@@ -11,6 +11,7 @@ import json
 import threading
 
 import pytest
+from tqdm import TMonitor
 
 from sim.viewer.server import check_port, url
 from tools.cli import main
@@ -30,7 +31,10 @@ def test_measure_mode_prints_rates_and_shuts_down(capsys):
     assert report["scene_updates_per_s"] > 0 and report["steps_per_s"] > 0 and report["planner_ms_median"] > 0
     assert report["drawn_rollouts"] == 64 and report["drawn_segments"] == 64 * 20
     assert (report["done"], report["reason"]) == (False, "running"), "says whether the episode ended meanwhile"
-    left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+    # tqdm's monitor is one daemon thread per process, started by the first progress bar
+    # (the BRT's build when the cache is empty) and kept until exit: not the viewer's.
+    left = [t.name for t in threading.enumerate()
+            if t not in before and t.is_alive() and not isinstance(t, TMonitor)]
     assert not left, f"threads left running after the command returned: {left}"
 
 

@@ -570,7 +570,10 @@ def sample_split(devices, samples: int | None = None) -> jax.sharding.NamedShard
 def replicate(tree, sample_devices):
     """``tree`` (the plan's state, ``x``, guard and task) placed once on every one of
     ``sample_devices``, as a :func:`jit_plan` split over them takes its arguments (an
-    argument on one device would be copied to the others at every call)."""
+    argument on one device would be copied to the others at every call); ``tree`` itself
+    for ``None`` (one device, as :func:`jit_plan` takes it)."""
+    if sample_devices is None:
+        return tree
     mesh = sample_split(sample_devices).mesh
     return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 

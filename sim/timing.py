@@ -47,15 +47,14 @@ def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats
     (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
     from tqdm.auto import tqdm
 
-    args = (jnp.asarray(x0), guard, task)
-    place = (lambda tree: mppi.replicate(tree, sample_devices)) if sample_devices else (lambda tree: tree)
-    args = place(args)
+    args = mppi.replicate((jnp.asarray(x0), guard, task), sample_devices)
     calls = {}
     for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
                              leave=False):
         config = config.with_(record=False)
         calls[name] = ChainedPlan(mppi.jit_plan(config, control_to_host=True, sample_devices=sample_devices),
-                                  place(mppi.init(config, jax.random.PRNGKey(0))), args, read_control)
+                                  mppi.replicate(mppi.init(config, jax.random.PRNGKey(0)), sample_devices), args,
+                                  read_control)
         calls[name]()
     return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
 

@@ -90,8 +90,7 @@ class PlannerBench:
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
             _check_backend("--backends", b)
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
-        placed = functools.partial(mppi.replicate, sample_devices=split) if split else (lambda tree: tree)
-        placed_args = placed((x0, guard, task))
+        placed_args = mppi.replicate((x0, guard, task), split)
         dev = device_description()
         rows = []
         from tqdm.auto import tqdm
@@ -113,11 +112,11 @@ class PlannerBench:
                 if executable not in steps:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                        sample_devices=split)
-                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], placed(state), placed_args,
-                                                               _WAITS[wait])
+                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], mppi.replicate(state, split),
+                                                               placed_args, _WAITS[wait])
                 if self.inner_steps and (name, block) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
-                    chains[name, block] = (lambda chained=chained, state=placed(state):
+                    chains[name, block] = (lambda chained=chained, state=mppi.replicate(state, split):
                                            jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
             per_call = time_interleaved(calls, self.repeats)

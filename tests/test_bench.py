@@ -129,7 +129,7 @@ def test_bench_planner_nav_uses_the_auto_threshold_of_nav(cache, capsys, monkeyp
 
 _THREADS_SCRIPT = """
 import json, os, pathlib, sys
-from tools.common import size_xla_cpu_pool
+from tools.devices import size_xla_cpu_pool
 if int(sys.argv[1]):
     size_xla_cpu_pool(int(sys.argv[1]))
 import jax.numpy as jnp

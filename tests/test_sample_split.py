@@ -1,8 +1,9 @@
 """One car's samples split over several devices give the one-device plan, and the
-commands that time it (`bench planner`, `eval`) take it.
+commands that time it (`bench planner`, `eval`) take it, by default (auto) where each
+device keeps enough samples.
 
-JAX fixes its CPU device count at start-up, so the split runs in a fresh process, which
-the first command with ``--sample-devices 2`` starts with two CPU devices.
+JAX fixes its CPU device count at start-up, so the split runs in fresh processes, whose
+first command starts JAX's CPU with the devices it asks for.
 """
 
 import json
@@ -18,19 +19,16 @@ from dualguard import mppi
 from dualguard.controllers import controller_config
 from dualguard.dynamics import KinematicBicycle
 from tools.cli import main
+from tools.devices import auto_sample_devices, sample_devices_for, usable_cores
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-# One fresh process: `eval` and `bench planner` with --sample-devices 2 first (the first
-# starts JAX's CPU as two devices, the second finds them), then the plans compared.
+# One fresh process: `bench planner --sample-devices 2` first (it starts JAX's CPU as two
+# devices), then the plans compared.
 SCRIPT = r"""
 import contextlib, io, json, sys
-out_dir = sys.argv[1]
 from tools.cli import main
-eval_code = main(["eval", "--track", "oval", "--controllers", "dualguard", "--episodes", "1", "--laps", "1",
-                  "--samples", "16", "--horizon", "8", "--time-limit", "0.2", "--resolution", "0.2", "--headings", "16",
-                  "--sample-devices", "2", "--out", out_dir])
 bench_out = io.StringIO()
 with contextlib.redirect_stdout(bench_out):
     bench_code = main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
@@ -44,7 +42,7 @@ setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.2, headings=16
 base = setup.base_config.with_(samples=64, horizon=8, record=False)
 x0 = jax.numpy.asarray(setup.track.start_pose, jax.numpy.float32)
 two = tuple(jax.devices()[:2])
-out = {"devices": len(jax.devices()), "eval_code": eval_code, "bench_code": bench_code,
+out = {"devices": len(jax.devices()), "bench_code": bench_code,
        "bench_rows": [json.loads(line) for line in bench_out.getvalue().splitlines() if line.startswith("{")]}
 for name in ("obs_penalty", "shield_mppi", "dualguard"):
     cfg = controllers.controller_config(name, base)
@@ -72,15 +70,47 @@ print(json.dumps(out))
 """
 
 
-@pytest.fixture(scope="module")
-def two_devices(tmp_path_factory):
-    """The fresh process's findings, and its eval's output folder."""
-    tmp = tmp_path_factory.mktemp("split")
+# Another fresh process: `eval` and `bench planner` with the default --sample-devices
+# (0, auto), eval first, at K that auto keeps on one device (250) and splits (500).
+AUTO_SCRIPT = r"""
+import contextlib, io, json, sys
+from tools.cli import main
+eval_code = main(["eval", "--track", "oval", "--controllers", "dualguard", "--episodes", "1", "--laps", "1",
+                  "--samples", "500", "--horizon", "4", "--time-limit", "0.1", "--resolution", "0.2",
+                  "--headings", "16", "--out", sys.argv[1]])
+bench_out = io.StringIO()
+with contextlib.redirect_stdout(bench_out):
+    bench_code = main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
+                       "--controllers", "dualguard", "--samples", "250", "500", "--horizons", "4",
+                       "--repeats", "2", "--inner-steps", "0"])
+import jax
+print(json.dumps({"devices": len(jax.devices()), "eval_code": eval_code, "bench_code": bench_code,
+                  "bench_rows": [json.loads(line) for line in bench_out.getvalue().splitlines()
+                                 if line.startswith("{")]}))
+"""
+
+
+def _fresh_process(tmp, script: str) -> dict:
+    """Runs ``script`` in a fresh Python (JAX on the CPU, the cache under ``tmp``) with
+    ``tmp / "eval"`` as its argument; returns the JSON of its last line."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", DUALGUARD_CACHE=str(tmp / "cache"))
-    done = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp / "eval")], cwd=ROOT, env=env,
+    done = subprocess.run([sys.executable, "-c", script, str(tmp / "eval")], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads(done.stdout.strip().splitlines()[-1]), tmp / "eval"
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    """The fresh process's findings."""
+    return _fresh_process(tmp_path_factory.mktemp("split"), SCRIPT)
+
+
+@pytest.fixture(scope="module")
+def auto_devices(tmp_path_factory):
+    """The auto process's findings, and its eval's output folder."""
+    tmp = tmp_path_factory.mktemp("auto")
+    return _fresh_process(tmp, AUTO_SCRIPT), tmp / "eval"
 
 
 @pytest.mark.slow
@@ -89,7 +119,7 @@ def test_two_devices_plan_as_one(two_devices):
     samples, and the update is all-reduced), yet the controls, every sample's cost and the
     warm start equal the one-device plan's over three chained calls, to the rounding of
     the sums over samples."""
-    out, _ = two_devices
+    out = two_devices
     assert out["devices"] == 2
     for name in ("obs_penalty", "shield_mppi", "dualguard"):
         r = out[name]
@@ -100,28 +130,46 @@ def test_two_devices_plan_as_one(two_devices):
 
 
 @pytest.mark.slow
-def test_eval_times_the_split_planner_and_loops_on_one_device(two_devices):
-    """`eval --sample-devices 2` starts the CPU as two devices, times the planners split
-    over both and runs the closed loop on the one device it has without the option; the
-    summary and the table say so."""
-    out, folder = two_devices
-    assert out["eval_code"] == 0
-    summary = json.loads((folder / "summary.json").read_text())
-    assert summary["comp_time_devices"] == 2 and summary["controllers"]["dualguard"]["comp_time_ms"] > 0
-    config = summary["config"]
-    assert config["closed_loop_devices"] == 1 and config["device"]["device_count"] == 2
-    assert config["options"]["sample_devices"] == 2
-
-
-@pytest.mark.slow
 def test_bench_planner_times_the_split_planner(two_devices):
-    """`bench planner --sample-devices 2` in a process whose JAX has two CPU devices already
-    (rows say so)."""
-    out, _ = two_devices
+    """`bench planner --sample-devices 2` starts JAX's CPU as two devices and times the
+    plans split over them (rows say so)."""
+    out = two_devices
     assert out["bench_code"] == 0
     rows = out["bench_rows"]
     assert [(r["controller"], r["sample_devices"]) for r in rows] == [("obs_penalty", 2), ("dualguard", 2)]
     assert all(r["median_ms"] > 0 and r["device_ms"] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_auto_splits_where_each_device_keeps_enough_samples(auto_devices):
+    """With the default --sample-devices (auto), `eval` starts the CPU as one device per
+    usable core that K = 500 fills with 250 samples each (two on the 2-core machine),
+    times the planners split over them and runs the closed loop on one device;
+    `bench planner` then keeps K = 250 on one device and splits K = 500."""
+    out, folder = auto_devices
+    split = auto_sample_devices(500, usable_cores())
+    assert out["eval_code"] == 0 and out["bench_code"] == 0 and out["devices"] == split
+    summary = json.loads((folder / "summary.json").read_text())
+    config = summary["config"]
+    assert summary["comp_time_devices"] == split and config["closed_loop_devices"] == 1
+    assert config["options"]["sample_devices"] == 0
+    assert [(r["samples"], r["sample_devices"]) for r in out["bench_rows"]] == [(250, 1), (500, split)]
+
+
+@pytest.mark.parametrize("samples, devices, split", [
+    (250, 2, 1), (499, 2, 1), (500, 2, 2), (1000, 2, 2), (4000, 2, 2), (1000, 1, 1),
+    (1000, 16, 4), (999, 2, 1), (750, 4, 3), (16, 2, 1), (4000, 16, 16),
+])
+def test_auto_sample_devices_leaves_each_device_enough_samples(samples, devices, split):
+    assert auto_sample_devices(samples, devices) == split
+
+
+def test_auto_keeps_one_device_where_jax_started_with_one():
+    """In a process whose JAX has one CPU device (this one), auto splits nothing, nor where
+    splitting is not allowed (a kernel backend, --distributed)."""
+    jax.devices()
+    assert sample_devices_for(0, 4000) is None and sample_devices_for(0, 4000, may_split=False) is None
+    assert sample_devices_for(1, 4000) is None
 
 
 def test_sample_split_refuses_bad_device_lists():
@@ -140,13 +188,13 @@ def test_sample_split_refuses_bad_device_lists():
      "--samples 15 does not split evenly over --sample-devices 2"),
     (["bench", "planner", "--sample-devices", "2", "--backends", "pallas_interpret"],
      "--sample-devices splits the scan rollout; --backends pallas_interpret runs on one device"),
-    (["bench", "planner", "--sample-devices", "0"], "--sample-devices must be at least 1, got 0"),
+    (["bench", "planner", "--sample-devices", "-1"], "--sample-devices must be 0 (auto) or more, got -1"),
     (["eval", "--sample-devices", "2", "--samples", "999"],
      "--samples 999 does not split evenly over --sample-devices 2"),
     (["eval", "--sample-devices", "2", "--backend", "pallas"],
      "--sample-devices splits the scan rollout; --backend pallas runs on one device"),
     (["eval", "--sample-devices", "2", "--distributed"], "not with --distributed"),
-    (["eval", "--sample-devices", "0"], "--sample-devices must be at least 1, got 0"),
+    (["eval", "--sample-devices", "-1"], "--sample-devices must be 0 (auto) or more, got -1"),
 ])
 def test_commands_refuse_sample_devices_they_cannot_use(capsys, args, message):
     """Refused in one line before any work (and before JAX would have to start with more

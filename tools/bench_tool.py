@@ -15,8 +15,8 @@ import tyro
 from dualguard import controllers, mppi
 from dualguard.track import load_track
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
-from tools.common import (CommandError, ask_cpu_devices, check_brt_grid, check_sample_devices, device_description,
-                          dumps, first_devices, pin_cores, print_table, refuse_options, size_xla_cpu_pool)
+from tools.common import CommandError, check_brt_grid, device_description, dumps, print_table, refuse_options
+from tools.devices import ask_sample_devices, check_sample_devices, pin_cores, sample_devices_for, size_xla_cpu_pool
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,8 +60,8 @@ class PlannerBench:
     """Pin the process to this many CPU cores (0: all). XLA sizes its CPU thread pool from the cores it may use; at K = 1000 one thread beats two on a 2-core machine, as a planner pinned to a core of a robot's computer would run."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
-    sample_devices: int = 1
-    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core of the 2-core machine: each rolls out its share on its own core. Rows say `sample_devices`."""
+    sample_devices: int = 0
+    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 250 samples (on the 2-core CPU: K = 250 on one device, K >= 500 on two); one device elsewhere. Rows say `sample_devices`."""
 
     def run(self) -> int:
         _at_least("--samples", self.samples)
@@ -79,18 +79,18 @@ class PlannerBench:
         if self.cpu_cores:
             pin_cores(self.cpu_cores)
         check_sample_devices(self.sample_devices, self.samples, self.backends, "--backends")
-        ask_cpu_devices(self.sample_devices)
+        ask_sample_devices(self.sample_devices, self.samples, may_split=not self.backends or "scan" in self.backends)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
-        split = first_devices(self.sample_devices)
         names = controllers.parse_controllers(self.controllers)
-        backends = self.backends or (("scan", "pallas") if jax.default_backend() == "gpu" and not split else ("scan",))
+        one_device = self.sample_devices <= 1
+        backends = self.backends or (("scan", "pallas") if jax.default_backend() == "gpu" and one_device else ("scan",))
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")
             _check_backend("--backends", b)
         base, guard, task, x0 = _planner_setup(self.task, self.track, self.resolution, self.headings)
-        placed_args = mppi.replicate((x0, guard, task), split)
+        placed_args = {}  # the (x0, guard, task) of each split, placed once
         dev = device_description()
         rows = []
         from tqdm.auto import tqdm
@@ -98,6 +98,9 @@ class PlannerBench:
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
             kernel = backend.startswith("pallas")
+            split = None if kernel else sample_devices_for(self.sample_devices, k)
+            if split not in placed_args:
+                placed_args[split] = mppi.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
             variants = [(name, block, graphs, wait) for block in blocks for graphs in graph_modes
@@ -113,7 +116,7 @@ class PlannerBench:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                        sample_devices=split)
                 calls[name, block, graphs, wait] = ChainedPlan(steps[executable], mppi.replicate(state, split),
-                                                               placed_args, _WAITS[wait])
+                                                               placed_args[split], _WAITS[wait])
                 if self.inner_steps and (name, block) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
                     chains[name, block] = (lambda chained=chained, state=mppi.replicate(state, split):
@@ -126,7 +129,7 @@ class PlannerBench:
                        "block": resolved[name, block] if kernel else None, "cuda_graphs": graphs, "wait": wait,
                        "record": self.record, "cpu_cores": dev["cpu_count"],
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
-                       "sample_devices": self.sample_devices, "platform": dev["backend"],
+                       "sample_devices": len(split) if split else 1, "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, "filter_threshold": base.filter_threshold,
                        **summarize_ms(per_call[name, block, graphs, wait]), "inner_steps": self.inner_steps}
                 if (name, block) in per_chain:

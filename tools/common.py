@@ -5,10 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import platform
-import re
 import statistics
 import sys
 import tempfile
@@ -127,119 +125,11 @@ def versions() -> dict:
 def device_description() -> dict:
     import jax
 
+    from tools.devices import usable_cores
+
     dev = jax.devices()[0]
     return {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
-            "device_count": jax.device_count(), "cpu_count": _cpu_count()}
-
-
-def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:
-    """The process's allowed cores and the first ``n`` of them, checked before JAX starts."""
-    import jax
-
-    if not hasattr(os, "sched_setaffinity"):
-        raise CommandError(f"{option} needs a system with CPU affinity (Linux)")
-    if jax._src.xla_bridge.backends_are_initialized():
-        raise CommandError(f"{option} must take effect before JAX starts; it started already")
-    allowed = sorted(os.sched_getaffinity(0))
-    if not 1 <= n <= len(allowed):
-        raise CommandError(f"{option} must be between 1 and {len(allowed)}, got {n}")
-    return allowed, allowed[:n]
-
-
-def pin_cores(n: int, option: str = "--cpu-cores") -> None:
-    """Restricts this process to its first ``n`` allowed cores; must run before JAX
-    creates its CPU client (the first array), which reads the allowed cores once."""
-    os.sched_setaffinity(0, _cores_for(n, option)[1])
-
-
-def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
-    """Creates JAX's CPU client with ``n`` XLA worker threads, the process keeping all its cores.
-
-    XLA sizes its CPU thread pool from the cores the process may use when JAX creates the
-    client. This allows only the first ``n`` while the client (and any GPU client) is
-    created, then gives every thread of the process all of them back, so nothing stays
-    pinned. Must run before JAX creates its CPU client (the first array).
-    """
-    import jax
-
-    allowed, first = _cores_for(n, option)
-    os.sched_setaffinity(0, first)
-    try:
-        jax.devices()
-    finally:
-        for task in pathlib.Path("/proc/self/task").iterdir():
-            try:
-                os.sched_setaffinity(int(task.name), allowed)
-            except (ProcessLookupError, ValueError):
-                pass
-
-
-def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
-    """Has JAX start its CPU as at least ``n`` devices, so that ``n`` of them can share one
-    car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX starts, unless
-    it started with ``n`` CPU devices or more.
-
-    Returns:
-        ``None`` for ``n == 1`` (nothing asked); else the CPU devices JAX would have had
-        without this (``jax_num_cpu_devices``, else XLA_FLAGS'
-        ``--xla_force_host_platform_device_count``, else 1; all of them if it had
-        started already): the ones the rest of the run keeps to.
-    """
-    import jax
-
-    if n < 1:
-        raise CommandError(f"{option} must be at least 1, got {n}")
-    if n == 1:
-        return None
-    if jax._src.xla_bridge.backends_are_initialized():
-        try:
-            started = len(jax.devices("cpu"))
-        except RuntimeError:  # JAX_PLATFORMS without the CPU
-            started = 0
-        if started < n:
-            raise CommandError(f"{option} must take effect before JAX starts; it started already, "
-                               f"with {started} CPU device(s)")
-        return started
-    asked = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
-    before = jax.config.jax_num_cpu_devices
-    before = before if before > 0 else int(asked.group(1)) if asked else 1
-    jax.config.update("jax_num_cpu_devices", max(n, before))
-    return before
-
-
-def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str], backend_option: str) -> None:
-    """Refuses (one line, before JAX starts) a ``--sample-devices`` that ``K`` in ``samples``
-    or a backend in ``backends`` (given by ``backend_option``) cannot use."""
-    if n < 1:
-        raise CommandError(f"--sample-devices must be at least 1, got {n}")
-    if n == 1:
-        return
-    for b in backends:
-        if b not in ("auto", "scan"):
-            raise CommandError(f"--sample-devices splits the scan rollout; {backend_option} {b} runs on one device")
-    for k in samples:
-        if k % n:
-            raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
-
-
-def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:
-    """The first ``n`` devices of JAX's default platform (``None`` for one: the plan's own
-    placement), or a CommandError when fewer are visible."""
-    import jax
-
-    if n == 1:
-        return None
-    visible = jax.devices()
-    if len(visible) < n:
-        raise CommandError(f"{option} {n}: only {len(visible)} {jax.default_backend()} device(s) visible")
-    return tuple(visible[:n])
-
-
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
+            "device_count": jax.device_count(), "cpu_count": usable_cores()}
 
 
 def mean_se(values: Iterable[float]) -> tuple[float, float]:

@@ -10,9 +10,9 @@ import sys
 from dualguard import controllers, mppi, racing
 from dualguard.track import track_names
 from sim import evaluate, randomize, report
-from tools.common import (CommandError, ask_cpu_devices, bicycle_with_disturbance, check_brt_grid, check_sample_devices,
-                          check_writable, device_description, first_devices, named, parse_threshold,
-                          size_xla_cpu_pool, versions)
+from tools.common import (CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, device_description,
+                          named, parse_threshold, versions)
+from tools.devices import ask_sample_devices, check_sample_devices, sample_devices_for, size_xla_cpu_pool
 
 # Library field names as the settings' errors name them, and the options that set them.
 OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
@@ -73,8 +73,8 @@ class EvalCommand:
     """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default), the process keeping all its cores. On the 2-core CPU one thread gives the lower CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
-    sample_devices: int = 1
-    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
+    sample_devices: int = 0
+    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. 0 (auto): on a CPU, one device per usable core while each keeps at least 250 samples; one device elsewhere and with --distributed. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
 
     def config(self) -> evaluate.EvalConfig:
         """The evaluation these options describe; a bad option is a CommandError naming it."""
@@ -103,7 +103,7 @@ class EvalCommand:
         check_sample_devices(self.sample_devices, (self.samples,), (self.backend,), "--backend")
         if self.distributed:
             jax.distributed.initialize()
-        loop_cpu_devices = ask_cpu_devices(self.sample_devices)
+        loop_cpu_devices = ask_sample_devices(self.sample_devices, (self.samples,), self._may_split())
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
         cfg = self.config()
@@ -138,17 +138,21 @@ class EvalCommand:
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
 
-    def _devices(self, loop_cpu_devices: int, backend: str) -> tuple:
-        """``(sample devices or None, closed-loop devices or None for every visible one)``."""
+    def _may_split(self) -> bool:
+        """Whether auto (``--sample-devices 0``) may split the timed planners' samples."""
+        return not self.distributed and self.backend in ("auto", "scan")
+
+    def _devices(self, loop_cpu_devices: int | None, backend: str) -> tuple:
+        """``(sample devices or None, closed-loop devices or None for every visible one)``:
+        the loop keeps to the CPU devices it would have had if more were asked for."""
         import jax
 
-        split = first_devices(self.sample_devices)
-        if split is None:
-            return None, None
-        if mppi.resolve_backend(backend) != "scan":
+        split = sample_devices_for(self.sample_devices, self.samples, self._may_split())
+        if split is not None and mppi.resolve_backend(backend) != "scan":
             raise CommandError(f"--sample-devices splits the scan rollout; --backend {backend} resolves to "
                                f"{mppi.resolve_backend(backend)} on this {jax.default_backend()}: pass --backend scan")
-        return split, (tuple(jax.devices()[:loop_cpu_devices]) if jax.default_backend() == "cpu" else None)
+        on_cpu = loop_cpu_devices is not None and jax.default_backend() == "cpu"
+        return split, (tuple(jax.devices()[:loop_cpu_devices]) if on_cpu else None)
 
 
 def check_output_folder(out: pathlib.Path, force: bool) -> None:

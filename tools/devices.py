@@ -1,0 +1,174 @@
+"""The CPU cores and devices a command runs on: pinning, XLA's CPU thread pool, and the
+devices one car's samples split over (``--cpu-cores``, ``--xla-cpu-threads``,
+``--sample-devices``). Each must take effect before JAX starts, so commands call these
+first."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+from typing import Iterable
+
+from tools.common import CommandError
+
+SAMPLES_PER_DEVICE = 250
+"""``--sample-devices 0`` (auto) leaves each device at least this many of a plan's samples.
+On the 2-core CPU two devices planned faster than one from K = 500 (250 each) and slower
+at K = 250, where their dispatch and all-reduces outweigh halving the rollout
+(docs/benchmarks.md)."""
+
+
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def auto_sample_devices(samples: int, devices: int) -> int:
+    """What ``--sample-devices 0`` (auto) splits ``samples`` over, given ``devices``
+    (one per core): the most that split them evenly with at least
+    :data:`SAMPLES_PER_DEVICE` each, else 1."""
+    n = max(1, min(devices, samples // SAMPLES_PER_DEVICE))
+    while samples % n:
+        n -= 1
+    return n
+
+
+def ask_sample_devices(requested: int, samples: Iterable[int], may_split: bool = True) -> int | None:
+    """Has JAX start its CPU with the devices ``--sample-devices`` needs: ``requested``
+    (:func:`ask_cpu_devices`), or for 0 (auto) as many as the largest of ``samples`` splits
+    over on this process's cores. Auto asks nothing where ``may_split`` is false or JAX has
+    started already (it then keeps to the devices there are).
+
+    Returns:
+        What :func:`ask_cpu_devices` returns: ``None`` where nothing was asked, else the
+        CPU devices the rest of the run (a closed loop) keeps to.
+    """
+    import jax
+
+    if requested:
+        return ask_cpu_devices(requested)
+    if not may_split or jax._src.xla_bridge.backends_are_initialized():
+        return None
+    return ask_cpu_devices(max(auto_sample_devices(k, usable_cores()) for k in samples))
+
+
+def sample_devices_for(requested: int, samples: int, may_split: bool = True) -> tuple | None:
+    """After JAX starts, the devices one plan of ``samples`` splits over (``None``: one):
+    the first ``requested`` (:func:`first_devices`), or for 0 (auto) the CPU devices
+    :func:`auto_sample_devices` picks from those there are, one per usable core; none off
+    a CPU, or where ``may_split`` is false."""
+    import jax
+
+    if requested:
+        return first_devices(requested)
+    if not may_split or jax.default_backend() != "cpu":
+        return None
+    return first_devices(auto_sample_devices(samples, min(len(jax.devices()), usable_cores())))
+
+
+def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:
+    """The process's allowed cores and the first ``n`` of them, checked before JAX starts."""
+    import jax
+
+    if not hasattr(os, "sched_setaffinity"):
+        raise CommandError(f"{option} needs a system with CPU affinity (Linux)")
+    if jax._src.xla_bridge.backends_are_initialized():
+        raise CommandError(f"{option} must take effect before JAX starts; it started already")
+    allowed = sorted(os.sched_getaffinity(0))
+    if not 1 <= n <= len(allowed):
+        raise CommandError(f"{option} must be between 1 and {len(allowed)}, got {n}")
+    return allowed, allowed[:n]
+
+
+def pin_cores(n: int, option: str = "--cpu-cores") -> None:
+    """Restricts this process to its first ``n`` allowed cores; must run before JAX
+    creates its CPU client (the first array), which reads the allowed cores once."""
+    os.sched_setaffinity(0, _cores_for(n, option)[1])
+
+
+def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
+    """Creates JAX's CPU client with ``n`` XLA worker threads, the process keeping all its cores.
+
+    XLA sizes its CPU thread pool from the cores the process may use when JAX creates the
+    client. This allows only the first ``n`` while the client (and any GPU client) is
+    created, then gives every thread of the process all of them back, so nothing stays
+    pinned. Must run before JAX creates its CPU client (the first array).
+    """
+    import jax
+
+    allowed, first = _cores_for(n, option)
+    os.sched_setaffinity(0, first)
+    try:
+        jax.devices()
+    finally:
+        for task in pathlib.Path("/proc/self/task").iterdir():
+            try:
+                os.sched_setaffinity(int(task.name), allowed)
+            except (ProcessLookupError, ValueError):
+                pass
+
+
+def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
+    """Has JAX start its CPU as at least ``n`` devices, so that ``n`` of them can share one
+    car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX starts, unless
+    it started with ``n`` CPU devices or more.
+
+    Returns:
+        ``None`` for ``n == 1`` (nothing asked); else the CPU devices JAX would have had
+        without this (``jax_num_cpu_devices``, else XLA_FLAGS'
+        ``--xla_force_host_platform_device_count``, else 1; all of them if it had
+        started already): the ones the rest of the run keeps to.
+    """
+    import jax
+
+    if n < 1:
+        raise CommandError(f"{option} must be at least 1, got {n}")
+    if n == 1:
+        return None
+    if jax._src.xla_bridge.backends_are_initialized():
+        try:
+            started = len(jax.devices("cpu"))
+        except RuntimeError:  # JAX_PLATFORMS without the CPU
+            started = 0
+        if started < n:
+            raise CommandError(f"{option} must take effect before JAX starts; it started already, "
+                               f"with {started} CPU device(s)")
+        return started
+    asked = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    before = jax.config.jax_num_cpu_devices
+    before = before if before > 0 else int(asked.group(1)) if asked else 1
+    jax.config.update("jax_num_cpu_devices", max(n, before))
+    return before
+
+
+def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str], backend_option: str) -> None:
+    """Refuses (one line, before JAX starts) a ``--sample-devices`` that ``K`` in ``samples``
+    or a backend in ``backends`` (given by ``backend_option``) cannot use (0, auto, is
+    never refused: it splits only where it can)."""
+    if n < 0:
+        raise CommandError(f"--sample-devices must be 0 (auto) or more, got {n}")
+    if n <= 1:
+        return
+    for b in backends:
+        if b not in ("auto", "scan"):
+            raise CommandError(f"--sample-devices splits the scan rollout; {backend_option} {b} runs on one device")
+    for k in samples:
+        if k % n:
+            raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
+
+
+def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:
+    """The first ``n`` devices of JAX's default platform (``None`` for one: the plan's own
+    placement), or a CommandError when fewer are visible."""
+    import jax
+
+    if n == 1:
+        return None
+    visible = jax.devices()
+    if len(visible) < n:
+        raise CommandError(f"{option} {n}: only {len(visible)} {jax.default_backend()} device(s) visible")
+    return tuple(visible[:n])

@@ -1,6 +1,6 @@
 """One car's samples split over several devices give the one-device plan, and the
-commands that time it (`bench planner`, `eval`) take it, by default (auto) where each
-device keeps enough samples.
+commands that time it (`bench planner`, `eval`, `nav`) take it, by default (auto) where
+each device keeps enough sample steps.
 
 JAX fixes its CPU device count at start-up, so the split runs in fresh processes, whose
 first command starts JAX's CPU with the devices it asks for.
@@ -70,31 +70,40 @@ print(json.dumps(out))
 """
 
 
-# Another fresh process: `eval` and `bench planner` with the default --sample-devices
-# (0, auto), eval first, at K that auto keeps on one device (250) and splits (500).
+# Another fresh process: `eval`, `nav` and `bench planner` with the default
+# --sample-devices (0, auto), eval first, at K x H that auto keeps on one device
+# (250 x 100) and splits over two (500 x 100 for eval and bench, 1000 x 50 for nav).
 AUTO_SCRIPT = r"""
 import contextlib, io, json, sys
 from tools.cli import main
 eval_code = main(["eval", "--track", "oval", "--controllers", "dualguard", "--episodes", "1", "--laps", "1",
-                  "--samples", "500", "--horizon", "4", "--time-limit", "0.1", "--resolution", "0.2",
+                  "--samples", "500", "--horizon", "100", "--time-limit", "0.1", "--resolution", "0.2",
                   "--headings", "16", "--out", sys.argv[1]])
+nav_out = io.StringIO()
+with contextlib.redirect_stdout(nav_out):
+    nav_code = main(["nav", *sys.argv[2].split()])
 bench_out = io.StringIO()
 with contextlib.redirect_stdout(bench_out):
     bench_code = main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
-                       "--controllers", "dualguard", "--samples", "250", "500", "--horizons", "4",
+                       "--controllers", "dualguard", "--samples", "250", "500", "--horizons", "100",
                        "--repeats", "2", "--inner-steps", "0"])
 import jax
 print(json.dumps({"devices": len(jax.devices()), "eval_code": eval_code, "bench_code": bench_code,
+                  "nav_code": nav_code, "nav": json.loads(nav_out.getvalue().strip().splitlines()[-1]),
                   "bench_rows": [json.loads(line) for line in bench_out.getvalue().splitlines()
                                  if line.startswith("{")]}))
 """
 
+# The planar navigation of the auto process, which the test runs again on one device.
+NAV_ARGS = ("--episodes 2 --samples 1000 --horizon 50 --steps 40 --resolution 41 41 24 "
+            "--controllers dualguard,obs_penalty --num-obstacles 12 --json")
+
 
 def _fresh_process(tmp, script: str) -> dict:
     """Runs ``script`` in a fresh Python (JAX on the CPU, the cache under ``tmp``) with
-    ``tmp / "eval"`` as its argument; returns the JSON of its last line."""
+    ``tmp / "eval"`` and :data:`NAV_ARGS` as its arguments; returns the JSON of its last line."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", DUALGUARD_CACHE=str(tmp / "cache"))
-    done = subprocess.run([sys.executable, "-c", script, str(tmp / "eval")], cwd=ROOT, env=env,
+    done = subprocess.run([sys.executable, "-c", script, str(tmp / "eval"), NAV_ARGS], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -108,9 +117,9 @@ def two_devices(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def auto_devices(tmp_path_factory):
-    """The auto process's findings, and its eval's output folder."""
+    """The auto process's findings, its eval's output folder and its cache folder."""
     tmp = tmp_path_factory.mktemp("auto")
-    return _fresh_process(tmp, AUTO_SCRIPT), tmp / "eval"
+    return _fresh_process(tmp, AUTO_SCRIPT), tmp / "eval", tmp / "cache"
 
 
 @pytest.mark.slow
@@ -143,11 +152,11 @@ def test_bench_planner_times_the_split_planner(two_devices):
 @pytest.mark.slow
 def test_auto_splits_where_each_device_keeps_enough_samples(auto_devices):
     """With the default --sample-devices (auto), `eval` starts the CPU as one device per
-    usable core that K = 500 fills with 250 samples each (two on the 2-core machine),
-    times the planners split over them and runs the closed loop on one device;
-    `bench planner` then keeps K = 250 on one device and splits K = 500."""
-    out, folder = auto_devices
-    split = auto_sample_devices(500, usable_cores())
+    usable core that K = 500, H = 100 fills with 25,000 sample steps each (two on the
+    2-core machine), times the planners split over them and runs the closed loop on one
+    device; `bench planner` then keeps K = 250 on one device and splits K = 500."""
+    out, folder, _ = auto_devices
+    split = auto_sample_devices(500, 100, usable_cores())
     assert out["eval_code"] == 0 and out["bench_code"] == 0 and out["devices"] == split
     summary = json.loads((folder / "summary.json").read_text())
     config = summary["config"]
@@ -156,20 +165,41 @@ def test_auto_splits_where_each_device_keeps_enough_samples(auto_devices):
     assert [(r["samples"], r["sample_devices"]) for r in out["bench_rows"]] == [(250, 1), (500, split)]
 
 
-@pytest.mark.parametrize("samples, devices, split", [
-    (250, 2, 1), (499, 2, 1), (500, 2, 2), (1000, 2, 2), (4000, 2, 2), (1000, 1, 1),
-    (1000, 16, 4), (999, 2, 1), (750, 4, 3), (16, 2, 1), (4000, 16, 16),
+@pytest.mark.slow
+def test_nav_times_split_planners_and_runs_the_same_episodes(auto_devices, monkeypatch, capsys):
+    """`nav` in the auto process times K = 1000, H = 50 split over the devices auto picks,
+    and its episodes are those of a run on one device (this process): crashes, goals,
+    relative costs and margins alike."""
+    jax.devices()  # this process's JAX starts as one device before nav could ask for more
+    out, _, cache = auto_devices
+    assert out["nav_code"] == 0
+    split = out["nav"]
+    assert split["config"]["comp_time_devices"] == auto_sample_devices(1000, 50, usable_cores())
+    monkeypatch.setenv("DUALGUARD_CACHE", str(cache))
+    assert main(["nav", *NAV_ARGS.split()]) == 0
+    one = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert one["config"]["comp_time_devices"] == 1
+    for name, row in one["controllers"].items():
+        timing = {"comp_time_ms", "comp_time_p90_ms"}
+        assert {k: v for k, v in row.items() if k not in timing} == {
+            k: v for k, v in split["controllers"][name].items() if k not in timing}, name
+
+
+@pytest.mark.parametrize("samples, horizon, devices, split", [
+    (250, 100, 2, 1), (500, 50, 2, 1), (500, 100, 2, 2), (1000, 50, 2, 2), (1000, 25, 2, 1), (1000, 100, 2, 2),
+    (4000, 100, 2, 2), (1000, 100, 1, 1), (1000, 100, 16, 4), (999, 100, 2, 1), (750, 100, 4, 3), (16, 8, 2, 1),
+    (4000, 100, 16, 16), (249, 101, 2, 1),
 ])
-def test_auto_sample_devices_leaves_each_device_enough_samples(samples, devices, split):
-    assert auto_sample_devices(samples, devices) == split
+def test_auto_sample_devices_leaves_each_device_enough_sample_steps(samples, horizon, devices, split):
+    assert auto_sample_devices(samples, horizon, devices) == split
 
 
 def test_auto_keeps_one_device_where_jax_started_with_one():
     """In a process whose JAX has one CPU device (this one), auto splits nothing, nor where
     splitting is not allowed (a kernel backend, --distributed)."""
     jax.devices()
-    assert sample_devices_for(0, 4000) is None and sample_devices_for(0, 4000, may_split=False) is None
-    assert sample_devices_for(1, 4000) is None
+    assert sample_devices_for(0, 4000, 100) is None and sample_devices_for(0, 4000, 100, may_split=False) is None
+    assert sample_devices_for(1, 4000, 100) is None
 
 
 def test_sample_split_refuses_bad_device_lists():
@@ -195,6 +225,9 @@ def test_sample_split_refuses_bad_device_lists():
      "--sample-devices splits the scan rollout; --backend pallas runs on one device"),
     (["eval", "--sample-devices", "2", "--distributed"], "not with --distributed"),
     (["eval", "--sample-devices", "-1"], "--sample-devices must be 0 (auto) or more, got -1"),
+    (["nav", "--sample-devices", "-1"], "--sample-devices must be 0 (auto) or more, got -1"),
+    (["nav", "--sample-devices", "2", "--samples", "251"],
+     "--samples 251 does not split evenly over --sample-devices 2"),
 ])
 def test_commands_refuse_sample_devices_they_cannot_use(capsys, args, message):
     """Refused in one line before any work (and before JAX would have to start with more
@@ -203,7 +236,7 @@ def test_commands_refuse_sample_devices_they_cannot_use(capsys, args, message):
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", [["bench", "planner"], ["eval"]])
+@pytest.mark.parametrize("command", [["bench", "planner"], ["eval"], ["nav"]])
 def test_sample_devices_cannot_follow_the_start_of_jax_with_fewer(capsys, command):
     jax.devices()
     assert main(command + ["--sample-devices", "2"]) == 2

@@ -61,7 +61,7 @@ class PlannerBench:
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
     sample_devices: int = 0
-    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 250 samples (on the 2-core CPU: K = 250 on one device, K >= 500 on two); one device elsewhere. Rows say `sample_devices`."""
+    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere. Rows say `sample_devices`."""
 
     def run(self) -> int:
         _at_least("--samples", self.samples)
@@ -79,7 +79,8 @@ class PlannerBench:
         if self.cpu_cores:
             pin_cores(self.cpu_cores)
         check_sample_devices(self.sample_devices, self.samples, self.backends, "--backends")
-        ask_sample_devices(self.sample_devices, self.samples, may_split=not self.backends or "scan" in self.backends)
+        ask_sample_devices(self.sample_devices, [(k, h) for k in self.samples for h in self.horizons],
+                           may_split=not self.backends or "scan" in self.backends)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
         names = controllers.parse_controllers(self.controllers)
@@ -98,7 +99,7 @@ class PlannerBench:
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
             kernel = backend.startswith("pallas")
-            split = None if kernel else sample_devices_for(self.sample_devices, k)
+            split = None if kernel else sample_devices_for(self.sample_devices, k, h)
             if split not in placed_args:
                 placed_args[split] = mppi.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)

@@ -12,10 +12,13 @@ from typing import Iterable
 
 from tools.common import CommandError
 
-SAMPLES_PER_DEVICE = 250
-"""``--sample-devices 0`` (auto) leaves each device at least this many of a plan's samples.
-On the 2-core CPU two devices planned faster than one from K = 500 (250 each) and slower
-at K = 250, where their dispatch and all-reduces outweigh halving the rollout
+SAMPLE_STEPS_PER_DEVICE = 25_000
+"""``--sample-devices 0`` (auto) leaves each device at least this many of a plan's sample
+steps (K x H over the devices). On the 2-core CPU two devices planned a racing car faster
+than one from K x H = 50,000 (K = 1000 at H = 50, K = 500 at H = 100), about as fast at
+25,000 (K = 500, H = 50; K = 250, H = 100: faster one stop, slower another), and slower
+below, where their dispatch and all-reduces outweigh halving the rollout; the planar
+navigation's planner split as slower at K = 500, H = 50 and faster at K = 1000, H = 50
 (docs/benchmarks.md)."""
 
 
@@ -27,21 +30,22 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_sample_devices(samples: int, devices: int) -> int:
-    """What ``--sample-devices 0`` (auto) splits ``samples`` over, given ``devices``
-    (one per core): the most that split them evenly with at least
-    :data:`SAMPLES_PER_DEVICE` each, else 1."""
-    n = max(1, min(devices, samples // SAMPLES_PER_DEVICE))
+def auto_sample_devices(samples: int, horizon: int, devices: int) -> int:
+    """What ``--sample-devices 0`` (auto) splits a plan of ``samples`` and ``horizon`` over,
+    given ``devices`` (one per core): the most that split the samples evenly with at least
+    :data:`SAMPLE_STEPS_PER_DEVICE` sample steps each, else 1."""
+    n = max(1, min(devices, samples * horizon // SAMPLE_STEPS_PER_DEVICE))
     while samples % n:
         n -= 1
     return n
 
 
-def ask_sample_devices(requested: int, samples: Iterable[int], may_split: bool = True) -> int | None:
+def ask_sample_devices(requested: int, plans: Iterable[tuple[int, int]], may_split: bool = True) -> int | None:
     """Has JAX start its CPU with the devices ``--sample-devices`` needs: ``requested``
-    (:func:`ask_cpu_devices`), or for 0 (auto) as many as the largest of ``samples`` splits
-    over on this process's cores. Auto asks nothing where ``may_split`` is false or JAX has
-    started already (it then keeps to the devices there are).
+    (:func:`ask_cpu_devices`), or for 0 (auto) as many as the largest of the ``plans``
+    (``(samples, horizon)`` pairs) splits over on this process's cores. Auto asks nothing
+    where ``may_split`` is false or JAX has started already (it then keeps to the devices
+    there are).
 
     Returns:
         What :func:`ask_cpu_devices` returns: ``None`` where nothing was asked, else the
@@ -53,21 +57,21 @@ def ask_sample_devices(requested: int, samples: Iterable[int], may_split: bool =
         return ask_cpu_devices(requested)
     if not may_split or jax._src.xla_bridge.backends_are_initialized():
         return None
-    return ask_cpu_devices(max(auto_sample_devices(k, usable_cores()) for k in samples))
+    return ask_cpu_devices(max(auto_sample_devices(k, h, usable_cores()) for k, h in plans))
 
 
-def sample_devices_for(requested: int, samples: int, may_split: bool = True) -> tuple | None:
-    """After JAX starts, the devices one plan of ``samples`` splits over (``None``: one):
-    the first ``requested`` (:func:`first_devices`), or for 0 (auto) the CPU devices
-    :func:`auto_sample_devices` picks from those there are, one per usable core; none off
-    a CPU, or where ``may_split`` is false."""
+def sample_devices_for(requested: int, samples: int, horizon: int, may_split: bool = True) -> tuple | None:
+    """After JAX starts, the devices one plan of ``samples`` and ``horizon`` splits over
+    (``None``: one): the first ``requested`` (:func:`first_devices`), or for 0 (auto) the
+    CPU devices :func:`auto_sample_devices` picks from those there are, one per usable
+    core; none off a CPU, or where ``may_split`` is false."""
     import jax
 
     if requested:
         return first_devices(requested)
     if not may_split or jax.default_backend() != "cpu":
         return None
-    return first_devices(auto_sample_devices(samples, min(len(jax.devices()), usable_cores())))
+    return first_devices(auto_sample_devices(samples, horizon, min(len(jax.devices()), usable_cores())))
 
 
 def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:

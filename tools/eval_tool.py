@@ -74,7 +74,7 @@ class EvalCommand:
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default), the process keeping all its cores. On the 2-core CPU one thread gives the lower CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
     sample_devices: int = 0
-    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. 0 (auto): on a CPU, one device per usable core while each keeps at least 250 samples; one device elsewhere and with --distributed. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
+    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere and with --distributed. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
 
     def config(self) -> evaluate.EvalConfig:
         """The evaluation these options describe; a bad option is a CommandError naming it."""
@@ -103,7 +103,8 @@ class EvalCommand:
         check_sample_devices(self.sample_devices, (self.samples,), (self.backend,), "--backend")
         if self.distributed:
             jax.distributed.initialize()
-        loop_cpu_devices = ask_sample_devices(self.sample_devices, (self.samples,), self._may_split())
+        loop_cpu_devices = ask_sample_devices(self.sample_devices, [(self.samples, self.horizon)],
+                                              self._may_split())
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
         cfg = self.config()
@@ -147,7 +148,7 @@ class EvalCommand:
         the loop keeps to the CPU devices it would have had if more were asked for."""
         import jax
 
-        split = sample_devices_for(self.sample_devices, self.samples, self._may_split())
+        split = sample_devices_for(self.sample_devices, self.samples, self.horizon, self._may_split())
         if split is not None and mppi.resolve_backend(backend) != "scan":
             raise CommandError(f"--sample-devices splits the scan rollout; --backend {backend} resolves to "
                                f"{mppi.resolve_backend(backend)} on this {jax.default_backend()}: pass --backend scan")

@@ -20,6 +20,7 @@ from sim.randomize import check_seed
 from sim.timing import plan_latencies
 from tools.common import (CommandError, check_new_file, device_description, dumps, given_options, mean_se,
                           parse_threshold, print_table, versions)
+from tools.devices import ask_sample_devices, check_sample_devices, sample_devices_for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +63,8 @@ class NavCommand:
     """Also write the JSON result to this file (an existing one is refused unless --force)."""
     force: bool = False
     """Replace an existing --out file."""
+    sample_devices: int = 0
+    """Time each planner (comp. ms) with its K samples split over this many devices (`mppi.jit_plan(..., sample_devices=...)`; the scan rollout, so a CPU). On a CPU, JAX is started with this many CPU devices, one per core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; the default K = 250, H = 50 stays on one); one device elsewhere. The episodes run on one device either way, so the other columns do not change."""
 
     def validate(self) -> None:
         """Checks the numeric options (before anything is loaded or solved)."""
@@ -94,6 +97,8 @@ class NavCommand:
                                filter_threshold=threshold)
 
     def run(self) -> int:
+        check_sample_devices(self.sample_devices, (self.samples,), (), "")
+        ask_sample_devices(self.sample_devices, [(self.samples, self.horizon)])
         self.validate()
         names = controllers.parse_controllers(self.controllers)
         threshold = parse_threshold(self.threshold)
@@ -108,6 +113,7 @@ class NavCommand:
             threshold = round(filters.recommended_threshold(guard, model, 0.02), 4)
         starts, goals = nav.sample_episodes(world, guard, self.episodes, self.seed)
         base = self.planner_config(threshold)
+        split = self._sample_devices(base)
         results = {}
         from tqdm.auto import tqdm
 
@@ -116,8 +122,10 @@ class NavCommand:
             r = nav.run_episodes(cfg, guard, world, starts, goals, self.steps, seed=self.seed)
             results[name] = jax.tree_util.tree_map(np.asarray, r)
         timing = plan_latencies({name: controllers.controller_config(name, base) for name in names}, guard,
-                                world.task(goals[0]), starts[0], repeats=30, progress=not self.json)
-        report = _report(names, results, timing, self._config(world, threshold, brt_info))
+                                world.task(goals[0]), starts[0], repeats=30, progress=not self.json,
+                                sample_devices=split)
+        config = dict(self._config(world, threshold, brt_info), comp_time_devices=len(split) if split else 1)
+        report = _report(names, results, timing, config)
         text = dumps(report, indent=None)
         if self.out:
             atomic_write_bytes(self.out, (dumps(report, indent=2) + "\n").encode(), parents=True)
@@ -126,6 +134,15 @@ class NavCommand:
         else:
             _print(report)
         return 0
+
+    def _sample_devices(self, base: mppi.MPPIConfig) -> tuple | None:
+        """The devices the timed planners split their samples over (``None``: one)."""
+        split = sample_devices_for(self.sample_devices, self.samples, self.horizon)
+        if split is not None and base.resolved_backend() != "scan":
+            raise CommandError(f"--sample-devices {self.sample_devices} splits the scan rollout; nav's planner runs "
+                               f"the {base.resolved_backend()} kernel on this {jax.default_backend()}: leave "
+                               f"--sample-devices at 0 or 1 here")
+        return split
 
     def _guard(self, world, model, log):
         if self.value_file is not None:
@@ -199,3 +216,5 @@ def _print(report: dict) -> None:
           f"threshold={cfg['threshold_used']}, rel. cost to {ref} over the episodes (rel. n) "
           f"that both the controller and {ref} finished")
     print_table(["controller", "crash %", "goal %", "rel. cost", "rel. n", "comp. ms", "min margin m"], rows)
+    if cfg["comp_time_devices"] > 1:
+        print(f"comp. ms: each planner's samples split over {cfg['comp_time_devices']} devices.")

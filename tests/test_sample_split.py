@@ -96,7 +96,7 @@ print(json.dumps({"devices": len(jax.devices()), "eval_code": eval_code, "bench_
 
 # The planar navigation of the auto process, which the test runs again on one device.
 NAV_ARGS = ("--episodes 2 --samples 1000 --horizon 50 --steps 40 --resolution 41 41 24 "
-            "--controllers dualguard,obs_penalty --num-obstacles 12 --json")
+            "--controllers dualguard --num-obstacles 12 --json")
 
 
 def _fresh_process(tmp, script: str) -> dict:

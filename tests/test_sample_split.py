@@ -19,7 +19,8 @@ from dualguard import mppi
 from dualguard.controllers import controller_config
 from dualguard.dynamics import KinematicBicycle
 from tools.cli import main
-from tools.devices import auto_sample_devices, sample_devices_for, usable_cores
+from tools.common import CommandError
+from tools.devices import auto_sample_devices, refuse_kernel_split, sample_devices_for, usable_cores
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -200,6 +201,18 @@ def test_auto_keeps_one_device_where_jax_started_with_one():
     jax.devices()
     assert sample_devices_for(0, 4000, 100) is None and sample_devices_for(0, 4000, 100, may_split=False) is None
     assert sample_devices_for(1, 4000, 100) is None
+
+
+def test_a_split_is_refused_where_the_planner_resolves_to_the_kernel():
+    """`--backend auto` (eval) and nav's planner resolve to the Pallas kernel on a GPU,
+    which only shows once JAX has started: a split of it is refused in one line, one
+    device or the scan is not."""
+    cpu = tuple(jax.devices("cpu")[:1])
+    refuse_kernel_split(None, "nav's planner", "pallas", "leave --sample-devices at 0 or 1 here")
+    refuse_kernel_split(cpu, "--backend auto", "scan", "pass --backend scan")
+    with pytest.raises(CommandError, match=r"^--sample-devices splits the scan rollout; --backend auto resolves to "
+                                           r"pallas on this cpu: pass --backend scan$"):
+        refuse_kernel_split(cpu, "--backend auto", "pallas", "pass --backend scan")
 
 
 def test_sample_split_refuses_bad_device_lists():

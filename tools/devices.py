@@ -22,6 +22,13 @@ navigation's planner split as slower at K = 500, H = 50 and faster at K = 1000, 
 (docs/benchmarks.md)."""
 
 
+def _jax_started() -> bool:
+    """Whether JAX has created its backends (after which its CPU device count is fixed)."""
+    import jax
+
+    return jax._src.xla_bridge.backends_are_initialized()
+
+
 def usable_cores() -> int:
     """The cores this process may run on."""
     try:
@@ -51,11 +58,9 @@ def ask_sample_devices(requested: int, plans: Iterable[tuple[int, int]], may_spl
         What :func:`ask_cpu_devices` returns: ``None`` where nothing was asked, else the
         CPU devices the rest of the run (a closed loop) keeps to.
     """
-    import jax
-
     if requested:
         return ask_cpu_devices(requested)
-    if not may_split or jax._src.xla_bridge.backends_are_initialized():
+    if not may_split or _jax_started():
         return None
     return ask_cpu_devices(max(auto_sample_devices(k, h, usable_cores()) for k, h in plans))
 
@@ -76,11 +81,9 @@ def sample_devices_for(requested: int, samples: int, horizon: int, may_split: bo
 
 def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:
     """The process's allowed cores and the first ``n`` of them, checked before JAX starts."""
-    import jax
-
     if not hasattr(os, "sched_setaffinity"):
         raise CommandError(f"{option} needs a system with CPU affinity (Linux)")
-    if jax._src.xla_bridge.backends_are_initialized():
+    if _jax_started():
         raise CommandError(f"{option} must take effect before JAX starts; it started already")
     allowed = sorted(os.sched_getaffinity(0))
     if not 1 <= n <= len(allowed):
@@ -133,7 +136,7 @@ def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
         raise CommandError(f"{option} must be at least 1, got {n}")
     if n == 1:
         return None
-    if jax._src.xla_bridge.backends_are_initialized():
+    if _jax_started():
         try:
             started = len(jax.devices("cpu"))
         except RuntimeError:  # JAX_PLATFORMS without the CPU
@@ -149,10 +152,11 @@ def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
     return before
 
 
-def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str], backend_option: str) -> None:
+def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str] = (),
+                         backend_option: str = "--backend") -> None:
     """Refuses (one line, before JAX starts) a ``--sample-devices`` that ``K`` in ``samples``
-    or a backend in ``backends`` (given by ``backend_option``) cannot use (0, auto, is
-    never refused: it splits only where it can)."""
+    or a backend in ``backends`` (given by ``backend_option``; none for a command without
+    one) cannot use (0, auto, is never refused: it splits only where it can)."""
     if n < 0:
         raise CommandError(f"--sample-devices must be 0 (auto) or more, got {n}")
     if n <= 1:
@@ -163,6 +167,18 @@ def check_sample_devices(n: int, samples: Iterable[int], backends: Iterable[str]
     for k in samples:
         if k % n:
             raise CommandError(f"--samples {k} does not split evenly over --sample-devices {n}")
+
+
+def refuse_kernel_split(split: tuple | None, planner: str, resolved_backend: str, remedy: str) -> None:
+    """Refuses (one line) to split samples (``split`` not ``None``) of a planner (named by
+    ``planner``) whose rollout resolves to a Pallas kernel, which runs on one device: a
+    backend that only resolves once JAX has started (``auto`` on a GPU), where
+    :func:`check_sample_devices` could not see it."""
+    import jax
+
+    if split is not None and resolved_backend != "scan":
+        raise CommandError(f"--sample-devices splits the scan rollout; {planner} resolves to {resolved_backend} "
+                           f"on this {jax.default_backend()}: {remedy}")
 
 
 def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:

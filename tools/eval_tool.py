@@ -12,7 +12,8 @@ from dualguard.track import track_names
 from sim import evaluate, randomize, report
 from tools.common import (CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, device_description,
                           named, parse_threshold, versions)
-from tools.devices import ask_sample_devices, check_sample_devices, sample_devices_for, size_xla_cpu_pool
+from tools.devices import (ask_sample_devices, check_sample_devices, refuse_kernel_split, sample_devices_for,
+                           size_xla_cpu_pool)
 
 # Library field names as the settings' errors name them, and the options that set them.
 OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
@@ -149,9 +150,7 @@ class EvalCommand:
         import jax
 
         split = sample_devices_for(self.sample_devices, self.samples, self.horizon, self._may_split())
-        if split is not None and mppi.resolve_backend(backend) != "scan":
-            raise CommandError(f"--sample-devices splits the scan rollout; --backend {backend} resolves to "
-                               f"{mppi.resolve_backend(backend)} on this {jax.default_backend()}: pass --backend scan")
+        refuse_kernel_split(split, f"--backend {backend}", mppi.resolve_backend(backend), "pass --backend scan")
         on_cpu = loop_cpu_devices is not None and jax.default_backend() == "cpu"
         return split, (tuple(jax.devices()[:loop_cpu_devices]) if on_cpu else None)
 

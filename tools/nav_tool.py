@@ -20,7 +20,7 @@ from sim.randomize import check_seed
 from sim.timing import plan_latencies
 from tools.common import (CommandError, check_new_file, device_description, dumps, given_options, mean_se,
                           parse_threshold, print_table, versions)
-from tools.devices import ask_sample_devices, check_sample_devices, sample_devices_for
+from tools.devices import ask_sample_devices, check_sample_devices, refuse_kernel_split, sample_devices_for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +97,7 @@ class NavCommand:
                                filter_threshold=threshold)
 
     def run(self) -> int:
-        check_sample_devices(self.sample_devices, (self.samples,), (), "")
+        check_sample_devices(self.sample_devices, (self.samples,))
         ask_sample_devices(self.sample_devices, [(self.samples, self.horizon)])
         self.validate()
         names = controllers.parse_controllers(self.controllers)
@@ -138,10 +138,7 @@ class NavCommand:
     def _sample_devices(self, base: mppi.MPPIConfig) -> tuple | None:
         """The devices the timed planners split their samples over (``None``: one)."""
         split = sample_devices_for(self.sample_devices, self.samples, self.horizon)
-        if split is not None and base.resolved_backend() != "scan":
-            raise CommandError(f"--sample-devices {self.sample_devices} splits the scan rollout; nav's planner runs "
-                               f"the {base.resolved_backend()} kernel on this {jax.default_backend()}: leave "
-                               f"--sample-devices at 0 or 1 here")
+        refuse_kernel_split(split, "nav's planner", base.resolved_backend(), "leave --sample-devices at 0 or 1 here")
         return split
 
     def _guard(self, world, model, log):

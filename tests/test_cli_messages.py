@@ -242,3 +242,21 @@ def test_every_default_is_shown(capsys, monkeypatch, argv):
     for name, text in options.items():
         marks = re.findall(r"\(default: ([^)]*)\)|(\(required\))", text)
         assert len(marks) == 1 and any(marks[0]), f"{argv} {name}: {text}"
+
+
+@pytest.mark.parametrize("argv, command", [
+    (["eval", "--bogus"], "dualguard eval"),
+    (["bench", "planner", "--sample", "8"], "dualguard bench planner"),
+    (["track", "bogus"], "dualguard track"),
+    (["bogus"], "dualguard"),
+])
+def test_parse_errors_point_to_the_command_help(capsys, monkeypatch, argv, command):
+    """tyro's parse errors end with the ``--help`` of the command that was typed, not the
+    root's: a wrong option of ``eval`` sends its user to ``dualguard eval --help``."""
+    monkeypatch.setenv("COLUMNS", "400")
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    captured = capsys.readouterr()
+    footer = captured.out + captured.err
+    assert f"For full helptext, run {command} --help" in footer, footer

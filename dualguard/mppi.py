@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dualguard import native
 from dualguard.dynamics import DubinsCar, KinematicBicycle, coerce_number_fields, is_integer
 from dualguard.filters import least_restrictive, shield_repair
 from dualguard.grid import ValueGrid
@@ -72,6 +73,12 @@ class MPPIConfig:
             the GPU has multiprocessors to spare (docs/benchmarks.md, "Samples per
             program" and "a corner's channels as one row"). A batch of many planners
             has none to spare: :meth:`for_batch` gives the default 32 there.
+        filter_kernel: how the scan rollout's sample filter reads the value grid on a
+            CPU: ``auto`` (the compiled kernel of :mod:`dualguard.native` where JAX's
+            default backend is the CPU and the kernel serves the model and guard and
+            could be built; XLA's lookup otherwise), ``xla``, or ``native`` (the kernel
+            wherever the plan runs on a CPU, or an error saying why it cannot). GPUs and
+            the Pallas kernel always use their own lookup.
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).
@@ -96,6 +103,7 @@ class MPPIConfig:
     initial_control: tuple[float, ...] | None = None
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
     block: int | None = None
+    filter_kernel: Literal["auto", "xla", "native"] = "auto"
     record: bool = True
     name: str = "custom"
 
@@ -127,6 +135,10 @@ class MPPIConfig:
             raise ValueError(f"unknown cost_source {self.cost_source!r}; valid: {', '.join(COST_SOURCES)}")
         if self.backend not in BACKENDS:
             raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
+        if self.filter_kernel not in native.FILTER_KERNELS:
+            raise ValueError(f"unknown filter_kernel {self.filter_kernel!r}; valid: {', '.join(native.FILTER_KERNELS)}")
+        if self.filter_kernel == "native" and not isinstance(self.model, KinematicBicycle):
+            raise ValueError(f"filter_kernel='native' serves the kinematic bicycle, not {type(self.model).__name__}")
         if not 0 < self.shield_gamma <= 1:
             raise ValueError(f"shield_gamma must be in (0, 1], got {self.shield_gamma!r}")
         if not is_integer(self.repair_steps) or self.repair_steps < 0:
@@ -312,13 +324,15 @@ def sample_noise(config: MPPIConfig, key: jax.Array) -> jax.Array:
 
 
 def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, noise_t,
-                    switches: Switches | None = None):
+                    switches: Switches | None = None, native_filter: bool = False):
     """The control a sample applies at state ``x``: clipped, then filtered (on parts).
 
     Args:
         x: ``nx`` arrays ``(B,)`` (or scalars); nominal_t: ``nu`` scalars; noise_t: ``nu``
             arrays ``(B,)``.
         switches: traced switches (default: the config's).
+        native_filter: filter with :func:`dualguard.native.sample_filter` where the plan
+            runs on a CPU (:func:`uses_native_filter` decides).
 
     Returns:
         ``(u parts, filtered (B,) bool)``.
@@ -328,12 +342,43 @@ def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, n
     u = tuple(jnp.clip(nominal_t[i] + noise_t[i], float(lo[i]), float(hi[i])) for i in range(model.nu))
     if not config.filter_samples:
         return u, jnp.zeros_like(noise_t[0], dtype=bool)
-    v, grad = guard.value_and_grad_parts(x)
-    filtered = v <= config.filter_threshold
-    if switches is not None:
-        filtered = filtered & (switches.filter_samples[0] > 0)
-    u_safe = model.safe_control_parts(x, grad)
-    return tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u)), filtered
+
+    def xla_filter():
+        v, grad = guard.value_and_grad_parts(x)
+        filtered = v <= config.filter_threshold
+        u_safe = model.safe_control_parts(x, grad)
+        return tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u)), filtered
+
+    if native_filter:
+        filtered_u, filtered = jax.lax.platform_dependent(
+            cpu=lambda: native.sample_filter(model, guard, config.filter_threshold, x, u), default=xla_filter)
+    else:
+        filtered_u, filtered = xla_filter()
+    if switches is None:
+        return filtered_u, filtered
+    on = switches.filter_samples[0] > 0
+    return tuple(jnp.where(on, a, b) for a, b in zip(filtered_u, u)), filtered & on
+
+
+def uses_native_filter(config: MPPIConfig, guard: ValueGrid | None) -> bool:
+    """Whether the scan rollout filters its samples with the compiled CPU kernel
+    (``config.filter_kernel``; :mod:`dualguard.native`).
+
+    Raises:
+        ValueError: ``native`` for a guard the kernel does not serve.
+        dualguard.native.NativeBuildError: ``native`` and the kernel cannot be built.
+    """
+    kind = config.filter_kernel
+    if kind == "xla" or not config.filter_samples or guard is None:
+        return False
+    if not native.supports(config.model, guard):
+        if kind == "native":
+            raise ValueError("filter_kernel='native' needs a 3-D (x, y, theta) value grid periodic in theta only")
+        return False
+    if kind == "native":
+        native.load()
+        return True
+    return jax.default_backend() == "cpu" and native.available()
 
 
 def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None):
@@ -396,8 +441,9 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
     nu = model.nu
     x = tuple(jnp.broadcast_to(x0[i], (k,)) for i in range(model.nx))
     v0 = _initial_value(config, guard, x, switches)
+    native_filter = uses_native_filter(config, guard)
     u0, filtered0 = sampled_control(config, guard, x, tuple(nominal[0, i] for i in range(nu)),
-                                    tuple(noise[:, 0, i] for i in range(nu)), switches)
+                                    tuple(noise[:, 0, i] for i in range(nu)), switches, native_filter)
     # Inputs of iteration t are those of step t + 1 (the last iteration's are unused).
     next_nominal = jnp.concatenate([nominal[1:], nominal[-1:]], 0)
     next_noise = jnp.concatenate([noise[:, 1:], noise[:, -1:]], 1)
@@ -407,7 +453,7 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
         nominal_t, noise_t = inputs
         x_next, v_next, cost = advance(config, guard, task, x, u, v, switches)
         u_next, filtered_next = sampled_control(config, guard, x_next, tuple(nominal_t[i] for i in range(nu)),
-                                                tuple(noise_t[:, i] for i in range(nu)), switches)
+                                                tuple(noise_t[:, i] for i in range(nu)), switches, native_filter)
         out = (jnp.stack(x_next, -1) if config.record else None, jnp.stack(u, -1),
                filtered if config.record else None)
         return (x_next, u_next, filtered_next, v_next, total + cost, count + filtered), out
@@ -420,6 +466,24 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
         return Rollouts(None, jnp.swapaxes(us, 0, 1), total, None, count)
     states = jnp.concatenate([jnp.broadcast_to(x0, (k, 1, model.nx)), jnp.swapaxes(xs, 0, 1)], axis=1)
     return Rollouts(states, jnp.swapaxes(us, 0, 1), total, jnp.swapaxes(filtered, 0, 1), count)
+
+
+def split_rollout(config: MPPIConfig, sample_sharding: jax.sharding.NamedSharding, x0, nominal, noise, guard,
+                  task, switches: Switches | None = None) -> Rollouts:
+    """:func:`rollout` with the ``K`` samples split over ``sample_sharding``'s devices:
+    each rolls out its share of ``noise`` (``shard_map``), the rest replicated, so every
+    operation of a rollout step, the CPU filter kernel's FFI call among them, runs on
+    the samples of its own device."""
+    mesh = sample_sharding.mesh
+    replicated, split = jax.sharding.PartitionSpec(), sample_sharding.spec
+
+    def local(x0, nominal, noise, guard, task, switches):
+        return rollout(config, x0, nominal, noise, guard, task, switches)
+
+    # check_vma=False: the scan's carries start replicated (zeros, the start state) and
+    # become per-device as the samples move them, which the check would refuse.
+    return jax.shard_map(local, mesh=mesh, in_specs=(replicated, replicated, split, replicated, replicated, replicated),
+                         out_specs=split, check_vma=False)(x0, nominal, noise, guard, task, switches)
 
 
 def _initial_value(config, guard, x, switches=None):
@@ -493,7 +557,8 @@ def plan(config: MPPIConfig, state: PlannerState, x, guard: ValueGrid | None, ta
     noise = sample_noise(config, sub)
     if sample_sharding is not None:
         noise = jax.lax.with_sharding_constraint(noise, sample_sharding)
-    return plan_with_noise(config, PlannerState(state.nominal, key), x, guard, task, noise, switches)
+    return plan_with_noise(config, PlannerState(state.nominal, key), x, guard, task, noise, switches,
+                           sample_sharding)
 
 
 # XLA options for a planner executable called once per control step from Python. On a
@@ -609,14 +674,18 @@ def control_to_host_options(device: jax.Device | None = None) -> dict:
     return {"in_shardings": on_device, "out_shardings": (on_device, pinned, on_device)}
 
 
-def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None):
+def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None,
+                    sample_sharding: jax.sharding.NamedSharding | None = None):
     """:func:`plan` with given perturbations ``noise (K, H, nu)`` (for reference tests)."""
     check_inputs(config, state, x, guard, task, switches, noise)
     model = config.model
     x = jnp.asarray(x, jnp.float32)
     lo, hi = (jnp.asarray(b) for b in model.control_bounds())
     state_ok = jnp.all(jnp.isfinite(x))
-    out = rollout(config, x, state.nominal, noise, guard, task, switches)
+    if sample_sharding is None:
+        out = rollout(config, x, state.nominal, noise, guard, task, switches)
+    else:
+        out = split_rollout(config, sample_sharding, x, state.nominal, noise, guard, task, switches)
     # Rollouts from a non-finite state are meaningless even where a task's cost stays
     # finite there (a field lookup gives its finite outside value): no sample counts.
     costs = jnp.where(state_ok, out.costs, jnp.nan)

@@ -48,6 +48,8 @@ class PlannerBench:
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
     """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `mppi.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
+    filter_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
+    """How the scan rollout's sample filter reads the value grid on a CPU (`MPPIConfig.filter_kernel`): 'auto' (the compiled kernel of `dualguard.native` where it can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `filter_kernel` ('native' or 'xla'; null for a controller without the sample filter or on a Pallas backend)."""
     record: bool = False
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
@@ -104,37 +106,41 @@ class PlannerBench:
                 placed_args[split] = mppi.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
-            variants = [(name, block, graphs, wait) for block in blocks for graphs in graph_modes
-                        for wait in self.waits for name in names]
-            steps, calls, chains, resolved = {}, {}, {}, {}
-            for name, block, graphs, wait in variants:
+            kinds = self.filter_kernels if not kernel else ("auto",)
+            variants = [(name, block, graphs, wait, kind) for block in blocks for graphs in graph_modes
+                        for wait in self.waits for kind in kinds for name in names]
+            steps, calls, chains, resolved, filter_kernel = {}, {}, {}, {}, {}
+            for name, block, graphs, wait, kind in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
-                                                                     block=block, record=self.record))
+                                                                     block=block, record=self.record,
+                                                                     filter_kernel=kind))
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 resolved[name, block] = cfg.program_samples
-                executable = (name, block, graphs, wait == "pinned")
+                filter_kernel[name, kind] = _filter_kernel_of(cfg, guard)
+                executable = (name, block, graphs, wait == "pinned", kind)
                 if executable not in steps:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                        sample_devices=split)
-                calls[name, block, graphs, wait] = ChainedPlan(steps[executable], mppi.replicate(state, split),
-                                                               placed_args[split], _WAITS[wait])
-                if self.inner_steps and (name, block) not in chains:
+                calls[name, block, graphs, wait, kind] = ChainedPlan(
+                    steps[executable], mppi.replicate(state, split), placed_args[split], _WAITS[wait])
+                if self.inner_steps and (name, block, kind) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
-                    chains[name, block] = (lambda chained=chained, state=mppi.replicate(state, split):
-                                           jax.block_until_ready(chained(state)))
+                    chains[name, block, kind] = (lambda chained=chained, state=mppi.replicate(state, split):
+                                                 jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
             per_call = time_interleaved(calls, self.repeats)
             per_chain = time_interleaved(chains, chain_repeats)
-            for name, block, graphs, wait in variants:
+            for name, block, graphs, wait, kind in variants:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
-                       "block": resolved[name, block] if kernel else None, "cuda_graphs": graphs, "wait": wait,
+                       "block": resolved[name, block] if kernel else None,
+                       "filter_kernel": filter_kernel[name, kind], "cuda_graphs": graphs, "wait": wait,
                        "record": self.record, "cpu_cores": dev["cpu_count"],
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
                        "sample_devices": len(split) if split else 1, "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, "filter_threshold": base.filter_threshold,
-                       **summarize_ms(per_call[name, block, graphs, wait]), "inner_steps": self.inner_steps}
-                if (name, block) in per_chain:
-                    row["device_ms"] = summarize_ms(per_chain[name, block])["median_ms"] / self.inner_steps
+                       **summarize_ms(per_call[name, block, graphs, wait, kind]), "inner_steps": self.inner_steps}
+                if (name, block, kind) in per_chain:
+                    row["device_ms"] = summarize_ms(per_chain[name, block, kind])["median_ms"] / self.inner_steps
                     row["chain_repeats"] = chain_repeats
                 rows.append(row)
                 if self.json:
@@ -142,6 +148,14 @@ class PlannerBench:
         if not self.json:
             _print_planner(rows)
         return 0
+
+
+def _filter_kernel_of(cfg, guard) -> str | None:
+    """Which sample filter ``cfg``'s plan runs on this machine: 'native', 'xla', or None
+    (no sample filter, or the Pallas kernel's own lookup)."""
+    if not cfg.filter_samples or cfg.resolved_backend() != "scan":
+        return None
+    return "native" if mppi.uses_native_filter(cfg, guard) and jax.default_backend() == "cpu" else "xla"
 
 
 # PlannerBench's racing-only options (field -> option), refused with --task nav.
@@ -248,10 +262,10 @@ def _planner_setup(task_name: str, track: str, resolution: float = 0.05, heading
 
 
 def _print_planner(rows):
-    print_table(["controller", "K", "H", "backend", "block", "CUDA graphs", "wait", "median ms", "p90 ms",
+    print_table(["controller", "K", "H", "backend", "block", "filter", "CUDA graphs", "wait", "median ms", "p90 ms",
                  "in-loop ms"],
                 [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"] or "-"),
-                  "yes" if r["cuda_graphs"] else "no", r["wait"], f"{r['median_ms']:.3f}",
+                  r["filter_kernel"] or "-", "yes" if r["cuda_graphs"] else "no", r["wait"], f"{r['median_ms']:.3f}",
                   f"{r['p90_ms']:.3f}", f"{r.get('device_ms', float('nan')):.3f}"] for r in rows])
 
 

@@ -1,0 +1,161 @@
+// DualGuard's sample filter on the CPU: one XLA FFI call per rollout step.
+//
+// For each sample it reads V and its node gradient from the value table by trilinear
+// interpolation (theta periodic), and where V <= threshold replaces the sampled control
+// with the kinematic bicycle's u*_safe (Eq. 9); the arithmetic follows
+// dualguard.grid.GridField.lookup_parts and dualguard.dynamics.KinematicBicycle.
+// dualguard/native.py builds this file and tests/test_native_filter.py keeps it equal to
+// the XLA lookup.
+//
+// The table is a GridField's: shape (n0, n1, n2 + 1, 4), C order, channels
+// (V, dV/dx, dV/dy, dV/dtheta), the first heading repeated after the last. So the two
+// headings of a cell are 8 contiguous floats, and a cell is 4 such rows.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+inline float clampf(float v, float lo, float hi) { return std::min(std::max(v, lo), hi); }
+
+struct Grid {
+  float lo0, lo1, lo2, inv0, inv1, inv2;
+  int64_t n0, n1, n2;
+};
+
+// Interpolates the 4 channels of the cell starting at `c` with fractions f0, f1, f2.
+inline void interpolate(const float* c, int64_t s0, int64_t s1, float f0, float f1, float f2, float out[4]) {
+  const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
+#if defined(__AVX2__) && defined(__FMA__)
+  __m256 acc = _mm256_mul_ps(_mm256_set1_ps(w00), _mm256_loadu_ps(c));
+  acc = _mm256_fmadd_ps(_mm256_set1_ps(w01), _mm256_loadu_ps(c + s1), acc);
+  acc = _mm256_fmadd_ps(_mm256_set1_ps(w10), _mm256_loadu_ps(c + s0), acc);
+  acc = _mm256_fmadd_ps(_mm256_set1_ps(w11), _mm256_loadu_ps(c + s0 + s1), acc);
+  acc = _mm256_mul_ps(acc, _mm256_setr_ps(1 - f2, 1 - f2, 1 - f2, 1 - f2, f2, f2, f2, f2));
+  _mm_storeu_ps(out, _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1)));
+#else
+  for (int ch = 0; ch < 4; ++ch) {
+    const float lower = w00 * c[ch] + w01 * c[s1 + ch] + w10 * c[s0 + ch] + w11 * c[s0 + s1 + ch];
+    const float upper = w00 * c[4 + ch] + w01 * c[s1 + 4 + ch] + w10 * c[s0 + 4 + ch] + w11 * c[s0 + s1 + 4 + ch];
+    out[ch] = (1 - f2) * lower + f2 * upper;
+  }
+#endif
+}
+
+ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ffi::Buffer<ffi::F32> py,
+                        ffi::Buffer<ffi::F32> pth, ffi::Buffer<ffi::F32> speed, ffi::Buffer<ffi::F32> steer,
+                        float lo0, float lo1, float lo2, float inv0, float inv1, float inv2, int64_t n0,
+                        int64_t n1, int64_t n2, float threshold, float outside, float v_lo, float v_hi,
+                        float steer_lo, float steer_hi, float tan_lo, float tan_hi, float wheelbase,
+                        ffi::ResultBuffer<ffi::F32> speed_out, ffi::ResultBuffer<ffi::F32> steer_out,
+                        ffi::ResultBuffer<ffi::PRED> filtered_out) {
+  const int64_t s1 = (n2 + 1) * 4, s0 = n1 * s1;
+  if (n0 < 2 || n1 < 2 || n2 < 1 || static_cast<int64_t>(table.element_count()) != n0 * s0) {
+    return ffi::Error::InvalidArgument("sample filter: the value table does not match its grid");
+  }
+  const size_t k = px.element_count();
+  if (py.element_count() != k || pth.element_count() != k || speed.element_count() != k ||
+      steer.element_count() != k) {
+    return ffi::Error::InvalidArgument("sample filter: state and control arrays differ in size");
+  }
+  const float* T = table.typed_data();
+  const float *X = px.typed_data(), *Y = py.typed_data(), *TH = pth.typed_data();
+  const float *U0 = speed.typed_data(), *U1 = steer.typed_data();
+  float *O0 = speed_out->typed_data(), *O1 = steer_out->typed_data();
+  bool* F = filtered_out->typed_data();
+  const float tol = 1e-4f, n2f = float(n2), hi0 = n0 - 1.0f + tol, hi1 = n1 - 1.0f + tol;
+  // Chunks of samples: first every sample's cell (its rows prefetched, so the chunk's
+  // loads overlap), then the interpolation and the filter.
+  constexpr size_t kChunk = 64;
+  int64_t cell[kChunk];
+  float frac[kChunk][3];
+  bool inside[kChunk];
+  for (size_t start = 0; start < k; start += kChunk) {
+    const size_t m = std::min(kChunk, k - start);
+    for (size_t j = 0; j < m; ++j) {
+      const size_t i = start + j;
+      const float p0 = (X[i] - lo0) * inv0, p1 = (Y[i] - lo1) * inv1;
+      float p2 = (TH[i] - lo2) * inv2;
+      const bool finite_heading = std::fabs(p2) < 1e30f;  // NaN/inf count as outside
+      p2 = finite_heading ? p2 : 0.f;
+      p2 = p2 - n2f * std::floor(p2 * (1.0f / n2f));
+      const bool in = finite_heading && p0 >= -tol && p0 <= hi0 && p1 >= -tol && p1 <= hi1;
+      // Clamped indices stay inside the table: the cell is read for every sample and
+      // the outside value selected after.
+      const float i0 = in ? clampf(std::floor(p0), 0.f, float(n0 - 2)) : 0.f;
+      const float i1 = in ? clampf(std::floor(p1), 0.f, float(n1 - 2)) : 0.f;
+      const float i2 = clampf(std::floor(p2), 0.f, float(n2 - 1));
+      cell[j] = int64_t(i0) * s0 + int64_t(i1) * s1 + int64_t(i2) * 4;
+      frac[j][0] = clampf(p0 - i0, 0.f, 1.f);
+      frac[j][1] = clampf(p1 - i1, 0.f, 1.f);
+      frac[j][2] = clampf(p2 - i2, 0.f, 1.f);
+      inside[j] = in;
+      const char* c = reinterpret_cast<const char*>(T + cell[j]);
+      __builtin_prefetch(c);
+      __builtin_prefetch(c + 4 * s1);
+      __builtin_prefetch(c + 4 * s0);
+      __builtin_prefetch(c + 4 * (s0 + s1));
+    }
+    for (size_t j = 0; j < m; ++j) {
+      const size_t i = start + j;
+      float a[4];
+      interpolate(T + cell[j], s0, s1, frac[j][0], frac[j][1], frac[j][2], a);
+      const float v = inside[j] ? a[0] : outside;
+      const bool filtered = v <= threshold;
+      float u0 = U0[i], u1 = U1[i];
+      if (filtered) {
+        const float gx = inside[j] ? a[1] : 0.f, gy = inside[j] ? a[2] : 0.f, gth = inside[j] ? a[3] : 0.f;
+        // grad . f = V (gx cos + gy sin + gth tan(delta) / L) + grad . d
+        u1 = gth >= 0 ? steer_hi : steer_lo;
+        const float turn = (gth >= 0 ? gth * tan_hi : gth * tan_lo) / wheelbase;
+        const float bracket = gx * std::cos(TH[i]) + gy * std::sin(TH[i]) + turn;
+        u0 = bracket >= 0 ? v_hi : v_lo;
+      }
+      O0[i] = u0;
+      O1[i] = u1;
+      F[i] = filtered;
+    }
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DualguardSampleFilter, SampleFilter,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // table
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // theta
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // speed
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // steering
+                                  .Attr<float>("lo0")
+                                  .Attr<float>("lo1")
+                                  .Attr<float>("lo2")
+                                  .Attr<float>("inv0")
+                                  .Attr<float>("inv1")
+                                  .Attr<float>("inv2")
+                                  .Attr<int64_t>("n0")
+                                  .Attr<int64_t>("n1")
+                                  .Attr<int64_t>("n2")
+                                  .Attr<float>("threshold")
+                                  .Attr<float>("outside")
+                                  .Attr<float>("v_lo")
+                                  .Attr<float>("v_hi")
+                                  .Attr<float>("steer_lo")
+                                  .Attr<float>("steer_hi")
+                                  .Attr<float>("tan_lo")
+                                  .Attr<float>("tan_hi")
+                                  .Attr<float>("wheelbase")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());

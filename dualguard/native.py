@@ -91,7 +91,8 @@ def build(cxx: str | None = None, directory: pathlib.Path | None = None) -> path
     cxx = cxx or compiler()
     if not cxx:
         raise NativeBuildError("no C++ compiler found: set CXX or install g++")
-    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-ffp-contract=off", "-w", *_vector_flags()]
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-ffp-contract=off", "-fno-trapping-math", "-fno-math-errno",
+             "-w", *_vector_flags()]
     recipe = "\0".join([SOURCE.read_text(), cxx, *flags, jaxlib.__version__])
     directory = pathlib.Path(directory) if directory is not None else library_dir()
     target = directory / f"sample_filter-{hashlib.sha256(recipe.encode()).hexdigest()[:16]}.so"

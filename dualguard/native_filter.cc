@@ -59,7 +59,8 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
                         ffi::ResultBuffer<ffi::F32> speed_out, ffi::ResultBuffer<ffi::F32> steer_out,
                         ffi::ResultBuffer<ffi::PRED> filtered_out) {
   const int64_t s1 = (n2 + 1) * 4, s0 = n1 * s1;
-  if (n0 < 2 || n1 < 2 || n2 < 1 || static_cast<int64_t>(table.element_count()) != n0 * s0) {
+  if (n0 < 2 || n1 < 2 || n2 < 1 || static_cast<int64_t>(table.element_count()) != n0 * s0 ||
+      n0 * s0 > INT32_MAX) {
     return ffi::Error::InvalidArgument("sample filter: the value table does not match its grid");
   }
   const size_t k = px.element_count();
@@ -73,12 +74,14 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
   float *O0 = speed_out->typed_data(), *O1 = steer_out->typed_data();
   bool* F = filtered_out->typed_data();
   const float tol = 1e-4f, n2f = float(n2), hi0 = n0 - 1.0f + tol, hi1 = n1 - 1.0f + tol;
-  // Chunks of samples: first every sample's cell (its rows prefetched, so the chunk's
-  // loads overlap), then the interpolation and the filter.
+  // Chunks of samples: every sample's cell first (a loop without branches, which the
+  // compiler vectorises), then its rows prefetched, so the chunk's loads overlap, then
+  // the interpolation and the filter.
   constexpr size_t kChunk = 64;
-  int64_t cell[kChunk];
-  float frac[kChunk][3];
-  bool inside[kChunk];
+  int32_t cell[kChunk], inside[kChunk];
+  float f0[kChunk], f1[kChunk], f2[kChunk];
+  const float m0 = float(n0 - 2), m1 = float(n1 - 2), m2 = float(n2 - 1), inv_n2 = 1.0f / n2f;
+  const int32_t t0 = int32_t(s0), t1 = int32_t(s1);
   for (size_t start = 0; start < k; start += kChunk) {
     const size_t m = std::min(kChunk, k - start);
     for (size_t j = 0; j < m; ++j) {
@@ -87,18 +90,20 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
       float p2 = (TH[i] - lo2) * inv2;
       const bool finite_heading = std::fabs(p2) < 1e30f;  // NaN/inf count as outside
       p2 = finite_heading ? p2 : 0.f;
-      p2 = p2 - n2f * std::floor(p2 * (1.0f / n2f));
-      const bool in = finite_heading && p0 >= -tol && p0 <= hi0 && p1 >= -tol && p1 <= hi1;
+      p2 = p2 - n2f * std::floor(p2 * inv_n2);
+      const bool in = finite_heading & (p0 >= -tol) & (p0 <= hi0) & (p1 >= -tol) & (p1 <= hi1);
       // Clamped indices stay inside the table: the cell is read for every sample and
       // the outside value selected after.
-      const float i0 = in ? clampf(std::floor(p0), 0.f, float(n0 - 2)) : 0.f;
-      const float i1 = in ? clampf(std::floor(p1), 0.f, float(n1 - 2)) : 0.f;
-      const float i2 = clampf(std::floor(p2), 0.f, float(n2 - 1));
-      cell[j] = int64_t(i0) * s0 + int64_t(i1) * s1 + int64_t(i2) * 4;
-      frac[j][0] = clampf(p0 - i0, 0.f, 1.f);
-      frac[j][1] = clampf(p1 - i1, 0.f, 1.f);
-      frac[j][2] = clampf(p2 - i2, 0.f, 1.f);
+      const float i0 = in ? clampf(std::floor(p0), 0.f, m0) : 0.f;
+      const float i1 = in ? clampf(std::floor(p1), 0.f, m1) : 0.f;
+      const float i2 = clampf(std::floor(p2), 0.f, m2);
+      cell[j] = int32_t(i0) * t0 + int32_t(i1) * t1 + int32_t(i2) * 4;
+      f0[j] = clampf(p0 - i0, 0.f, 1.f);
+      f1[j] = clampf(p1 - i1, 0.f, 1.f);
+      f2[j] = clampf(p2 - i2, 0.f, 1.f);
       inside[j] = in;
+    }
+    for (size_t j = 0; j < m; ++j) {
       const char* c = reinterpret_cast<const char*>(T + cell[j]);
       __builtin_prefetch(c);
       __builtin_prefetch(c + 4 * s1);
@@ -108,7 +113,7 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
     for (size_t j = 0; j < m; ++j) {
       const size_t i = start + j;
       float a[4];
-      interpolate(T + cell[j], s0, s1, frac[j][0], frac[j][1], frac[j][2], a);
+      interpolate(T + cell[j], s0, s1, f0[j], f1[j], f2[j], a);
       const float v = inside[j] ? a[0] : outside;
       const bool filtered = v <= threshold;
       float u0 = U0[i], u1 = U1[i];

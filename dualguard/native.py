@@ -69,7 +69,10 @@ def library_dir() -> pathlib.Path:
     """
     if os.environ.get("DUALGUARD_NATIVE_DIR"):
         return pathlib.Path(os.environ["DUALGUARD_NATIVE_DIR"])
-    root = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+    try:
+        root = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+    except RuntimeError:  # no home folder to be found
+        root = pathlib.Path(tempfile.gettempdir())
     return pathlib.Path(root) / "dualguard" / "native"
 
 

@@ -200,3 +200,19 @@ def test_bench_rows_say_which_filter_ran(tmp_path, monkeypatch, capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
     assert sorted((r["controller"], r["filter_kernel"] or "-") for r in rows) == [
         ("dualguard", "native"), ("dualguard", "xla"), ("obs_penalty", "-"), ("obs_penalty", "-")]
+
+
+def test_the_scalar_loop_filters_as_the_xla_lookup(tmp_path):
+    """The kernel built without AVX2 (the loop a CPU without it compiles) passes the
+    lookup test above, in a fresh process that builds it."""
+    script = (
+        "from dualguard import native\n"
+        "native._vector_flags = lambda: []\n"
+        "from tests.test_native_filter import test_kernel_filters_as_the_xla_lookup as check\n"
+        "check()\n"
+        "print(native.load().name)\n")
+    env = dict(os.environ, DUALGUARD_NATIVE_DIR=str(tmp_path), JAX_PLATFORMS="cpu")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                         cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert run.returncode == 0, run.stderr
+    assert [p.name for p in tmp_path.iterdir()] == [run.stdout.split()[-1]]

@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dualguard.grid import EDGE_TOLERANCE
+
 SOURCE = pathlib.Path(__file__).with_name("native_filter.cc")
 TARGET = "dualguard_sample_filter"
 FILTER_KERNELS = ("auto", "xla", "native")
@@ -192,6 +194,7 @@ def sample_filter(model, guard, threshold: float, x, u) -> tuple[tuple, jax.Arra
                   ("inv0", f32(1.0 / spec.spacing[0])), ("inv1", f32(1.0 / spec.spacing[1])),
                   ("inv2", f32(1.0 / spec.spacing[2])),
                   ("n0", np.int64(spec.shape[0])), ("n1", np.int64(spec.shape[1])), ("n2", np.int64(spec.shape[2])),
+                  ("edge_tolerance", f32(EDGE_TOLERANCE)),
                   ("threshold", f32(threshold)), ("outside", f32(guard.field.outside[0])),
                   ("v_lo", f32(v_lo)), ("v_hi", f32(v_hi)), ("steer_lo", f32(steer_lo)), ("steer_hi", f32(steer_hi)),
                   ("tan_lo", f32(math.tan(steer_lo))), ("tan_hi", f32(math.tan(steer_hi))),

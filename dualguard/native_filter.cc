@@ -27,11 +27,6 @@ namespace {
 
 inline float clampf(float v, float lo, float hi) { return std::min(std::max(v, lo), hi); }
 
-struct Grid {
-  float lo0, lo1, lo2, inv0, inv1, inv2;
-  int64_t n0, n1, n2;
-};
-
 // Interpolates the 4 channels of the cell starting at `c` with fractions f0, f1, f2.
 inline void interpolate(const float* c, int64_t s0, int64_t s1, float f0, float f1, float f2, float out[4]) {
   const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
@@ -54,14 +49,17 @@ inline void interpolate(const float* c, int64_t s0, int64_t s1, float f0, float 
 ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ffi::Buffer<ffi::F32> py,
                         ffi::Buffer<ffi::F32> pth, ffi::Buffer<ffi::F32> speed, ffi::Buffer<ffi::F32> steer,
                         float lo0, float lo1, float lo2, float inv0, float inv1, float inv2, int64_t n0,
-                        int64_t n1, int64_t n2, float threshold, float outside, float v_lo, float v_hi,
+                        int64_t n1, int64_t n2, float edge_tolerance, float threshold, float outside,
+                        float v_lo, float v_hi,
                         float steer_lo, float steer_hi, float tan_lo, float tan_hi, float wheelbase,
                         ffi::ResultBuffer<ffi::F32> speed_out, ffi::ResultBuffer<ffi::F32> steer_out,
                         ffi::ResultBuffer<ffi::PRED> filtered_out) {
   const int64_t s1 = (n2 + 1) * 4, s0 = n1 * s1;
-  if (n0 < 2 || n1 < 2 || n2 < 1 || static_cast<int64_t>(table.element_count()) != n0 * s0 ||
-      n0 * s0 > INT32_MAX) {
+  if (n0 < 2 || n1 < 2 || n2 < 1 || static_cast<int64_t>(table.element_count()) != n0 * s0) {
     return ffi::Error::InvalidArgument("sample filter: the value table does not match its grid");
+  }
+  if (n0 * s0 > INT32_MAX) {
+    return ffi::Error::InvalidArgument("sample filter: the value table has more than 2^31 floats");
   }
   const size_t k = px.element_count();
   if (py.element_count() != k || pth.element_count() != k || speed.element_count() != k ||
@@ -73,7 +71,7 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
   const float *U0 = speed.typed_data(), *U1 = steer.typed_data();
   float *O0 = speed_out->typed_data(), *O1 = steer_out->typed_data();
   bool* F = filtered_out->typed_data();
-  const float tol = 1e-4f, n2f = float(n2), hi0 = n0 - 1.0f + tol, hi1 = n1 - 1.0f + tol;
+  const float tol = edge_tolerance, n2f = float(n2), hi0 = n0 - 1.0f + tol, hi1 = n1 - 1.0f + tol;
   // Chunks of samples: every sample's cell first (a loop without branches, which the
   // compiler vectorises), then its rows prefetched, so the chunk's loads overlap, then
   // the interpolation and the filter.
@@ -152,6 +150,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DualguardSampleFilter, SampleFilter,
                                   .Attr<int64_t>("n0")
                                   .Attr<int64_t>("n1")
                                   .Attr<int64_t>("n2")
+                                  .Attr<float>("edge_tolerance")
                                   .Attr<float>("threshold")
                                   .Attr<float>("outside")
                                   .Attr<float>("v_lo")

@@ -113,7 +113,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
         loop_devices: the devices the closed loop's batch is spread over (default: every
             visible device, :func:`sim.closed_loop.run`).
         sample_devices: the devices each timed planner splits its samples over
-            (``mppi.jit_plan``'s ``sample_devices``; default: one).
+            (``dualguard.placement.jit_plan``'s ``sample_devices``; default: one).
     """
     setup = racing.load_setup(cfg.track, cfg.brt, log=log)
     setup = dataclasses.replace(setup, task=dataclasses.replace(setup.task, k_c=cfg.k_c))

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard import mppi
+from dualguard import mppi, placement
 
 
 def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
@@ -42,18 +42,18 @@ def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats
     car's controller makes it (:class:`ChainedPlan`): the plan without ``record`` (a
     controller keeps no sample trajectories), each call from the state the last one
     returned, from the call until ``u`` is read on the host
-    (``mppi.jit_plan(..., control_to_host=True)``), its samples split over
+    (``placement.jit_plan(..., control_to_host=True)``), its samples split over
     ``sample_devices`` when given. Each is compiled first, then all are timed in turn
     (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
     from tqdm.auto import tqdm
 
-    args = mppi.replicate((jnp.asarray(x0), guard, task), sample_devices)
+    args = placement.replicate((jnp.asarray(x0), guard, task), sample_devices)
     calls = {}
     for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
                              leave=False):
         config = config.with_(record=False)
-        calls[name] = ChainedPlan(mppi.jit_plan(config, control_to_host=True, sample_devices=sample_devices),
-                                  mppi.replicate(mppi.init(config, jax.random.PRNGKey(0)), sample_devices), args,
+        calls[name] = ChainedPlan(placement.jit_plan(config, control_to_host=True, sample_devices=sample_devices),
+                                  placement.replicate(mppi.init(config, jax.random.PRNGKey(0)), sample_devices), args,
                                   read_control)
         calls[name]()
     return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dualguard import mppi
+from dualguard import mppi, placement
 from dualguard.controllers import CONTROLLER_NAMES, controller_config, parse_controllers
 from dualguard.dynamics import KinematicBicycle
 from dualguard.filters import shield_repair
@@ -172,7 +172,7 @@ def test_jit_plan_is_plan(problem):
     options differ."""
     base, guard, task, x0 = problem
     cfg = controller_config("dualguard", base)
-    step, reference = mppi.jit_plan(cfg), jax.jit(mppi.plan, static_argnums=0)
+    step, reference = placement.jit_plan(cfg), jax.jit(mppi.plan, static_argnums=0)
     a = b = mppi.init(cfg, jax.random.PRNGKey(3))
     for _ in range(3):
         a, u_a, info_a = step(a, x0, guard, task)
@@ -188,7 +188,7 @@ def test_jit_plan_control_to_host(problem, caplog):
     the state chains into the next call without compiling the plan again."""
     base, guard, task, x0 = problem
     cfg = controller_config("dualguard", base)
-    on_host, on_device = mppi.jit_plan(cfg, control_to_host=True), mppi.jit_plan(cfg)
+    on_host, on_device = placement.jit_plan(cfg, control_to_host=True), placement.jit_plan(cfg)
     a = b = mppi.init(cfg, jax.random.PRNGKey(3))
     for i in range(3):
         with jax.log_compiles(i > 0), caplog.at_level(logging.WARNING):
@@ -207,15 +207,15 @@ def test_jit_plan_compiles_once_per_config(problem, caplog):
     ``eval`` in one process) gives the function already compiled; a different config
     gets its own."""
     base, guard, task, x0 = problem
-    first = mppi.jit_plan(controller_config("dualguard", base))
+    first = placement.jit_plan(controller_config("dualguard", base))
     first(mppi.init(controller_config("dualguard", base), jax.random.PRNGKey(0)), x0, guard, task)
     again = controller_config("dualguard", base)
     with jax.log_compiles(), caplog.at_level(logging.WARNING):
-        mppi.jit_plan(again)(mppi.init(again, jax.random.PRNGKey(1)), x0, guard, task)
+        placement.jit_plan(again)(mppi.init(again, jax.random.PRNGKey(1)), x0, guard, task)
     assert not [r for r in caplog.records if "Compiling" in r.getMessage()], "an equal config compiled again"
-    assert mppi.jit_plan(again) is first
-    assert mppi.jit_plan(again.with_(samples=again.samples + 1)) is not first
-    assert mppi.jit_plan(again, control_to_host=True) is not first
+    assert placement.jit_plan(again) is first
+    assert placement.jit_plan(again.with_(samples=again.samples + 1)) is not first
+    assert placement.jit_plan(again, control_to_host=True) is not first
 
 
 def test_timed_plan_chains_the_state(problem):
@@ -225,7 +225,7 @@ def test_timed_plan_chains_the_state(problem):
 
     base, guard, task, x0 = problem
     cfg = controller_config("dualguard", base)
-    step = mppi.jit_plan(cfg, control_to_host=True)
+    step = placement.jit_plan(cfg, control_to_host=True)
     timed = ChainedPlan(step, mppi.init(cfg, jax.random.PRNGKey(5)), (x0, guard, task), read_control)
     state = mppi.init(cfg, jax.random.PRNGKey(5))
     for _ in range(3):

@@ -15,7 +15,7 @@ import sys
 import jax
 import pytest
 
-from dualguard import mppi
+from dualguard import mppi, placement
 from dualguard.controllers import controller_config
 from dualguard.dynamics import KinematicBicycle
 from tools.cli import main
@@ -37,7 +37,7 @@ with contextlib.redirect_stdout(bench_out):
                        "--repeats", "2", "--inner-steps", "2", "--sample-devices", "2"])
 import jax
 import numpy as np
-from dualguard import controllers, mppi, racing
+from dualguard import controllers, mppi, placement, racing
 
 setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.2, headings=16), log=lambda m: None)
 base = setup.base_config.with_(samples=64, horizon=8, record=False)
@@ -47,10 +47,10 @@ out = {"devices": len(jax.devices()), "bench_code": bench_code,
        "bench_rows": [json.loads(line) for line in bench_out.getvalue().splitlines() if line.startswith("{")]}
 for name in ("obs_penalty", "shield_mppi", "dualguard"):
     cfg = controllers.controller_config(name, base)
-    one_step, split_step = mppi.jit_plan(cfg), mppi.jit_plan(cfg, control_to_host=True, sample_devices=two)
+    one_step, split_step = placement.jit_plan(cfg), placement.jit_plan(cfg, control_to_host=True, sample_devices=two)
     a = mppi.init(cfg, jax.random.PRNGKey(3))
-    b = mppi.replicate(a, two)
-    args = mppi.replicate((x0, setup.guard, setup.task), two)
+    b = placement.replicate(a, two)
+    args = placement.replicate((x0, setup.guard, setup.task), two)
     u_diff = cost_diff = 0.0
     for _ in range(3):
         a, u_a, info_a = one_step(a, x0, setup.guard, setup.task)
@@ -64,7 +64,7 @@ for name in ("obs_penalty", "shield_mppi", "dualguard"):
                  "state_devices": len(b.nominal.sharding.device_set),
                  "half_rows": "f32[32,8" in hlo or "f32[32]" in hlo, "all_reduce": "all-reduce" in hlo}
 try:
-    mppi.jit_plan(base.with_(samples=63), sample_devices=two)
+    placement.jit_plan(base.with_(samples=63), sample_devices=two)
 except ValueError as err:
     out["uneven"] = str(err)
 print(json.dumps(out))
@@ -219,11 +219,11 @@ def test_sample_split_refuses_bad_device_lists():
     base = controller_config("dualguard", mppi.MPPIConfig(model=KinematicBicycle(), samples=8, horizon=4))
     cpu = jax.devices("cpu")[0]
     with pytest.raises(ValueError, match="sample_devices is empty"):
-        mppi.jit_plan(base, sample_devices=())
+        placement.jit_plan(base, sample_devices=())
     with pytest.raises(ValueError, match="sample_devices repeats a device"):
-        mppi.jit_plan(base, sample_devices=(cpu, cpu))
+        placement.jit_plan(base, sample_devices=(cpu, cpu))
     with pytest.raises(ValueError, match="sample_devices splits the scan rollout; backend 'pallas_interpret'"):
-        mppi.jit_plan(base.with_(backend="pallas_interpret"), sample_devices=(cpu,))
+        placement.jit_plan(base.with_(backend="pallas_interpret"), sample_devices=(cpu,))
 
 
 @pytest.mark.parametrize("args, message", [

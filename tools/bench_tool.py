@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from dualguard import controllers, mppi
+from dualguard import controllers, mppi, placement
 from dualguard.track import load_track
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
 from tools.common import CommandError, check_brt_grid, device_description, dumps, print_table, refuse_options
@@ -45,9 +45,9 @@ class PlannerBench:
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers, each from the planner state the previous call returned, as a controller calls it."""
     compare_graphs: bool = False
-    """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `mppi.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
+    """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
-    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `mppi.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
+    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
     filter_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
     """How the scan rollout's sample filter reads the value grid on a CPU (`MPPIConfig.filter_kernel`): 'auto' (the compiled kernel of `dualguard.native` where it can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `filter_kernel` ('native' or 'xla'; null for a controller without the sample filter or on a Pallas backend)."""
     record: bool = False
@@ -63,7 +63,7 @@ class PlannerBench:
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
     sample_devices: int = 0
-    """Split each plan's K samples over this many devices (`mppi.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere. Rows say `sample_devices`."""
+    """Split each plan's K samples over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere. Rows say `sample_devices`."""
 
     def run(self) -> int:
         _at_least("--samples", self.samples)
@@ -103,7 +103,7 @@ class PlannerBench:
             kernel = backend.startswith("pallas")
             split = None if kernel else sample_devices_for(self.sample_devices, k, h)
             if split not in placed_args:
-                placed_args[split] = mppi.replicate((x0, guard, task), split)
+                placed_args[split] = placement.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
             kinds = self.filter_kernels if not kernel else ("auto",)
@@ -122,10 +122,10 @@ class PlannerBench:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                        sample_devices=split)
                 calls[name, block, graphs, wait, kind] = ChainedPlan(
-                    steps[executable], mppi.replicate(state, split), placed_args[split], _WAITS[wait])
+                    steps[executable], placement.replicate(state, split), placed_args[split], _WAITS[wait])
                 if self.inner_steps and (name, block, kind) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
-                    chains[name, block, kind] = (lambda chained=chained, state=mppi.replicate(state, split):
+                    chains[name, block, kind] = (lambda chained=chained, state=placement.replicate(state, split):
                                                  jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
             per_call = time_interleaved(calls, self.repeats)
@@ -192,16 +192,16 @@ def _some(option: str, values: tuple) -> None:
 
 
 def _per_call_step(cfg, cuda_graphs: bool, control_to_host: bool = False, sample_devices=None):
-    """The plan called once per step: `mppi.jit_plan`, or jitted with XLA's default options
+    """The plan called once per step: `dualguard.placement.jit_plan`, or jitted with XLA's default options
     (the whole plan as one CUDA graph on a GPU); the control in pinned host memory with
     ``control_to_host``; the samples split over ``sample_devices`` when given."""
     if not cuda_graphs:
-        return mppi.jit_plan(cfg, control_to_host, sample_devices)
+        return placement.jit_plan(cfg, control_to_host, sample_devices)
     if sample_devices:
-        split = mppi.sample_split(sample_devices, cfg.samples)
+        split = placement.sample_split(sample_devices, cfg.samples)
         return jax.jit(functools.partial(mppi.plan, cfg, sample_sharding=split),
-                       **mppi.replicated_options(split.mesh, control_to_host))
-    options = mppi.control_to_host_options() if control_to_host else {}
+                       **placement.replicated_options(split.mesh, control_to_host))
+    options = placement.control_to_host_options() if control_to_host else {}
     return jax.jit(functools.partial(mppi.plan, cfg), **options)
 
 
@@ -222,7 +222,7 @@ def _chained_plans(cfg, guard, task, x0, steps: int, sample_devices=None):
     control, the output-filter flag and the fraction of filtered sample steps), so XLA
     cannot drop work the closed loop pays for.
     """
-    split = mppi.sample_split(sample_devices, cfg.samples) if sample_devices else None
+    split = placement.sample_split(sample_devices, cfg.samples) if sample_devices else None
 
     def chain(state, x0, guard, task):
         def body(st, _):
@@ -235,7 +235,7 @@ def _chained_plans(cfg, guard, task, x0, steps: int, sample_devices=None):
         return jax.jit(lambda state: chain(state, x0, guard, task))
     replicated = jax.sharding.NamedSharding(split.mesh, jax.sharding.PartitionSpec())
     jitted = jax.jit(chain, in_shardings=replicated, out_shardings=replicated)
-    args = mppi.replicate((x0, guard, task), sample_devices)
+    args = placement.replicate((x0, guard, task), sample_devices)
     return lambda state: jitted(state, *args)
 
 

@@ -121,7 +121,7 @@ def size_xla_cpu_pool(n: int, option: str = "--xla-cpu-threads") -> None:
 
 def ask_cpu_devices(n: int, option: str = "--sample-devices") -> int | None:
     """Has JAX start its CPU as at least ``n`` devices, so that ``n`` of them can share one
-    car's samples (:func:`dualguard.mppi.sample_split`); must run before JAX starts, unless
+    car's samples (:func:`dualguard.placement.sample_split`); must run before JAX starts, unless
     it started with ``n`` CPU devices or more.
 
     Returns:

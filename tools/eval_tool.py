@@ -75,7 +75,7 @@ class EvalCommand:
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default), the process keeping all its cores. On the 2-core CPU one thread gives the lower CompTime (a planner for one car), two the shorter run (the batched closed loop)."""
     sample_devices: int = 0
-    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `mppi.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere and with --distributed. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
+    """Time each planner (CompTime) with its K samples split over this many devices (scan backend; `dualguard.placement.jit_plan(..., sample_devices=...)`). On a CPU, JAX is started with this many CPU devices, one per core: on the 2-core CPU DualGuard's CompTime at K = 1000 fell from about 12.5 to about 8.3 ms. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere and with --distributed. The closed loop keeps to the devices it has without this option, so every other column is unchanged."""
 
     def config(self) -> evaluate.EvalConfig:
         """The evaluation these options describe; a bad option is a CommandError naming it."""

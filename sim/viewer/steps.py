@@ -14,7 +14,7 @@ import math
 
 import jax
 
-from dualguard import controllers, mppi
+from dualguard import controllers, mppi, placement
 from dualguard.racing import RacingTask
 from sim import env as env_lib
 
@@ -109,7 +109,7 @@ class PlanFrame:
     output_filtered: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=0, compiler_options=mppi.PER_CALL_COMPILER_OPTIONS)
+@functools.partial(jax.jit, static_argnums=0, compiler_options=placement.PER_CALL_COMPILER_OPTIONS)
 def plan_step(config: mppi.MPPIConfig, planner: mppi.PlannerState, obs, guard, task):
     """One planner call from observation ``obs (4,)``: ``(planner, u (2,), PlanFrame)``."""
     x = obs[:3]

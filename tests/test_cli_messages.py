@@ -11,7 +11,7 @@ import pytest
 
 from dualguard.track import load_track
 from dualguard.track.mesh import surface_mesh
-from tools import bench_tool, brt_tool, eval_tool, nav_tool, track_tool, view_tool
+from tools import bench_brt, bench_planner, bench_sim, brt_tool, eval_tool, nav_tool, track_tool, view_tool
 from tools.cli import main
 
 
@@ -197,7 +197,7 @@ def test_help_phrases_are_not_broken_across_lines(capsys, monkeypatch):
 
 @pytest.mark.parametrize("cls", [eval_tool.EvalCommand, brt_tool.BrtCommand, track_tool.TrackNew,
                                  track_tool.TrackImport, track_tool.TrackShow, track_tool.TrackExport,
-                                 bench_tool.PlannerBench, bench_tool.BrtBench, bench_tool.SimBench,
+                                 bench_planner.PlannerBench, bench_brt.BrtBench, bench_sim.SimBench,
                                  nav_tool.NavCommand, view_tool.ViewCommand])
 def test_docstrings_render_as_whole_sentences(cls):
     """tyro keeps a field docstring's line breaks, and a class docstring's before a line that

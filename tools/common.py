@@ -88,6 +88,37 @@ def check_brt_grid(resolution: float, headings: int) -> None:
         raise named(err, {"resolution": "--resolution", "headings": "--headings"}) from None
 
 
+def check_at_least(option: str, values: tuple[int, ...], low: int = 1) -> None:
+    """Refuses (one line naming ``option``) an empty ``values`` or a value below ``low``."""
+    check_some(option, values)
+    for v in values:
+        if v < low:
+            raise CommandError(f"{option} must be at least {low}, got {v}")
+
+
+def check_blocks(blocks: tuple[int, ...]) -> None:
+    """Refuses (one line) a ``--blocks`` value that is not a power of two."""
+    for b in blocks:
+        if b < 1 or b & (b - 1):
+            raise CommandError(f"--blocks takes powers of two, got {b}")
+
+
+def check_backend_option(option: str, backend: str) -> None:
+    """:func:`dualguard.mppi.check_backend` as one line naming ``option``."""
+    try:
+        from dualguard.mppi import check_backend
+
+        check_backend(backend)
+    except ValueError as err:
+        raise CommandError(f"{option}: {err}") from None
+
+
+def check_some(option: str, values: tuple) -> None:
+    """Refuses (one line naming ``option``) an empty ``values``."""
+    if not values:
+        raise CommandError(f"{option} needs at least one value")
+
+
 def parse_threshold(text: str) -> float | None:
     """``"auto"`` -> None, else a finite float."""
     if text.strip().lower() == "auto":

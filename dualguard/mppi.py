@@ -72,12 +72,13 @@ class MPPIConfig:
             the GPU has multiprocessors to spare (docs/benchmarks.md, "Samples per
             program" and "a corner's channels as one row"). A batch of many planners
             has none to spare: :meth:`for_batch` gives the default 32 there.
-        filter_kernel: how the scan rollout's sample filter reads the value grid on a
-            CPU: ``auto`` (the compiled kernel of :mod:`dualguard.native` where JAX's
-            default backend is the CPU and the kernel serves the model and guard and
-            could be built; XLA's lookup otherwise), ``xla``, or ``native`` (the kernel
-            wherever the plan runs on a CPU, or an error saying why it cannot). GPUs and
-            the Pallas kernel always use their own lookup.
+        lookup_kernel: how the scan rollout reads the value grid on a CPU, in the
+            sample filter and in the BRT and Shield costs: ``auto`` (the compiled
+            kernels of :mod:`dualguard.native` where JAX's default backend is the CPU,
+            the kernels serve the guard (and, for the filter, the model) and could be
+            built; XLA's lookup otherwise), ``xla``, or ``native`` (the kernels wherever
+            the plan runs on a CPU, or an error saying why they cannot). GPUs and the
+            Pallas kernel always use their own lookup.
         record: keep every sample's trajectory and per-step filter flags in the plan
             info (for viewers and tests); off in long batched runs, where they would
             only cost memory and bandwidth (``K x H`` per car and step).
@@ -102,7 +103,7 @@ class MPPIConfig:
     initial_control: tuple[float, ...] | None = None
     backend: Literal["auto", "scan", "pallas", "pallas_interpret"] = "auto"
     block: int | None = None
-    filter_kernel: Literal["auto", "xla", "native"] = "auto"
+    lookup_kernel: Literal["auto", "xla", "native"] = "auto"
     record: bool = True
     name: str = "custom"
 
@@ -134,10 +135,10 @@ class MPPIConfig:
             raise ValueError(f"unknown cost_source {self.cost_source!r}; valid: {', '.join(COST_SOURCES)}")
         if self.backend not in BACKENDS:
             raise ValueError(f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
-        if self.filter_kernel not in native.FILTER_KERNELS:
-            raise ValueError(f"unknown filter_kernel {self.filter_kernel!r}; valid: {', '.join(native.FILTER_KERNELS)}")
-        if self.filter_kernel == "native" and not isinstance(self.model, KinematicBicycle):
-            raise ValueError(f"filter_kernel='native' serves the kinematic bicycle, not {type(self.model).__name__}")
+        if self.lookup_kernel not in native.LOOKUP_KERNELS:
+            raise ValueError(f"unknown lookup_kernel {self.lookup_kernel!r}; valid: {', '.join(native.LOOKUP_KERNELS)}")
+        if self.lookup_kernel == "native" and not isinstance(self.model, KinematicBicycle):
+            raise ValueError(f"lookup_kernel='native' serves the kinematic bicycle, not {type(self.model).__name__}")
         if not 0 < self.shield_gamma <= 1:
             raise ValueError(f"shield_gamma must be in (0, 1], got {self.shield_gamma!r}")
         if not is_integer(self.repair_steps) or self.repair_steps < 0:
@@ -331,7 +332,7 @@ def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, n
             arrays ``(B,)``.
         switches: traced switches (default: the config's).
         native_filter: filter with :func:`dualguard.native.sample_filter` where the plan
-            runs on a CPU (:func:`uses_native_filter` decides).
+            runs on a CPU (:func:`native_lookups` decides).
 
     Returns:
         ``(u parts, filtered (B,) bool)``.
@@ -359,55 +360,77 @@ def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, n
     return tuple(jnp.where(on, a, b) for a, b in zip(filtered_u, u)), filtered & on
 
 
-def uses_native_filter(config: MPPIConfig, guard: ValueGrid | None) -> bool:
-    """Whether the scan rollout filters its samples with the compiled CPU kernel
-    (``config.filter_kernel``; :mod:`dualguard.native`).
+def native_lookups(config: MPPIConfig, guard: ValueGrid | None, switches: Switches | None = None) -> tuple[bool, bool]:
+    """Which of the scan rollout's value-grid reads run on the compiled CPU kernels
+    (``config.lookup_kernel``; :mod:`dualguard.native`).
+
+    Args:
+        switches: traced switches are given (every cost source is then read).
+
+    Returns:
+        ``(sample filter, V of the BRT and Shield costs)``.
 
     Raises:
-        ValueError: ``native`` for a guard the kernel does not serve.
-        dualguard.native.NativeBuildError: ``native`` and the kernel cannot be built.
+        ValueError: ``native`` for a guard the kernels do not serve.
+        dualguard.native.NativeBuildError: ``native`` and the kernels cannot be built.
     """
-    kind = config.filter_kernel
-    if kind == "xla" or not config.filter_samples or guard is None:
-        return False
-    if not native.supports(config.model, guard):
+    filtering = config.filter_samples
+    costing = switches is not None or config.cost_source in ("brt", "shield")
+    kind = config.lookup_kernel
+    if kind == "xla" or guard is None or not (filtering or costing):
+        return False, False
+    if not native.supports_grid(guard):
         if kind == "native":
-            raise ValueError("filter_kernel='native' needs a 3-D (x, y, theta) value grid periodic in theta only")
-        return False
+            raise ValueError("lookup_kernel='native' needs a 3-D (x, y, theta) value grid periodic in theta only")
+        return False, False
     if kind == "native":
         native.load()
-        return True
-    return jax.default_backend() == "cpu" and native.available()
+    elif not (jax.default_backend() == "cpu" and native.available()):
+        return False, False
+    return filtering and native.supports(config.model, guard), costing
 
 
-def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None):
+def _value_parts(guard: ValueGrid, x, native_value: bool):
+    """``V`` at ``x`` (parts): on the CPU kernel where ``native_value`` and the plan runs on
+    a CPU, XLA's lookup otherwise."""
+    if not native_value:
+        return guard.value_parts(x)
+    return jax.lax.platform_dependent(cpu=lambda: native.value_lookup(guard, x), default=lambda: guard.value_parts(x))
+
+
+def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None,
+            native_value: bool = False):
     """One model step under ``u`` and its stage cost with the safety term (on parts).
 
     Args:
         v_prev: ``V(x)`` (read by the shield cost only).
         switches: traced switches (default: the config's).
+        native_value: read ``V`` with :func:`dualguard.native.value_lookup` where the
+            plan runs on a CPU (:func:`native_lookups` decides).
 
     Returns:
         ``(x_next parts, V(x_next) (or v_prev when unused), cost (B,))``.
     """
     zero_d = tuple(0.0 for _ in range(config.model.nd))
     x_next = config.model.step_parts(x, u, zero_d, config.dt)
-    cost, v_next = arrival_cost(config, guard, task, x_next, u, v_prev, switches)
+    cost, v_next = arrival_cost(config, guard, task, x_next, u, v_prev, switches, native_value)
     return x_next, v_next, cost
 
 
-def arrival_cost(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None):
+def arrival_cost(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None,
+                 native_value: bool = False):
     """The stage cost of arriving at ``x`` under ``u``, with the safety term (on parts).
 
     Args:
         v_prev: ``V`` of the previous state (read by the shield cost only).
+        native_value: as for :func:`advance`.
 
     Returns:
         ``(cost (B,), V(x) (or v_prev when unused))``.
     """
     cost = task.stage_cost(x, u)
     sources = COST_SOURCES if switches is not None else (config.cost_source,)
-    v = guard.value_parts(x) if {"brt", "shield"} & set(sources) else v_prev
+    v = _value_parts(guard, x, native_value) if {"brt", "shield"} & set(sources) else v_prev
     terms = {"none": 0.0}
     if "obs" in sources:
         terms["obs"] = jnp.where(task.failure_margin(x) <= 0, config.penalty, 0.0)
@@ -439,8 +462,8 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
     k = noise.shape[0]
     nu = model.nu
     x = tuple(jnp.broadcast_to(x0[i], (k,)) for i in range(model.nx))
-    v0 = _initial_value(config, guard, x, switches)
-    native_filter = uses_native_filter(config, guard)
+    native_filter, native_value = native_lookups(config, guard, switches)
+    v0 = _initial_value(config, guard, x, switches, native_value)
     u0, filtered0 = sampled_control(config, guard, x, tuple(nominal[0, i] for i in range(nu)),
                                     tuple(noise[:, 0, i] for i in range(nu)), switches, native_filter)
     # Inputs of iteration t are those of step t + 1 (the last iteration's are unused).
@@ -450,7 +473,7 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
     def body(carry, inputs):
         x, u, filtered, v, total, count = carry
         nominal_t, noise_t = inputs
-        x_next, v_next, cost = advance(config, guard, task, x, u, v, switches)
+        x_next, v_next, cost = advance(config, guard, task, x, u, v, switches, native_value)
         u_next, filtered_next = sampled_control(config, guard, x_next, tuple(nominal_t[i] for i in range(nu)),
                                                 tuple(noise_t[:, i] for i in range(nu)), switches, native_filter)
         out = (jnp.stack(x_next, -1) if config.record else None, jnp.stack(u, -1),
@@ -485,9 +508,9 @@ def split_rollout(config: MPPIConfig, sample_sharding: jax.sharding.NamedShardin
                          out_specs=split, check_vma=False)(x0, nominal, noise, guard, task, switches)
 
 
-def _initial_value(config, guard, x, switches=None):
+def _initial_value(config, guard, x, switches=None, native_value: bool = False):
     if switches is not None or config.cost_source == "shield":
-        return guard.value_parts(x)
+        return _value_parts(guard, x, native_value)
     return jnp.zeros_like(x[0])
 
 

@@ -1,20 +1,23 @@
-"""DualGuard's sample filter as a compiled kernel on the CPU (one XLA FFI call a step).
+"""The scan rollout's value-grid reads as compiled kernels on the CPU (one XLA FFI call a step).
 
 On the CPU, XLA's gather costs per element it gathers: reading ``V`` and its gradient
 for every sample at every rollout step made DualGuard 1.5-1.6x obs_penalty's time,
-where reading ``V`` alone already cost 1.38x (docs/benchmarks.md, "CPU"). The kernel in
-``native_filter.cc`` does the same lookup, ``u*_safe`` and least-restrictive select in
-one loop over the samples, four 8-float loads a sample with AVX2.
+where reading ``V`` alone (the BRT and Shield costs) already cost 1.38x
+(docs/benchmarks.md, "CPU"). ``native_filter.cc`` holds two kernels, each one loop over
+the samples: the sample filter (the lookup of ``V`` and its gradient, ``u*_safe`` and
+the least-restrictive select; four 8-float loads a sample with AVX2) and the lookup of
+``V`` alone.
 
 The first use in a process compiles it with the system's C++ compiler (``$CXX``, else
 ``c++`` or ``g++``) into :func:`library_dir`, under a name that fingerprints the source,
 the compiler, its flags and jaxlib, and registers it with XLA; later processes load that
 file. Where it cannot be built,
-``MPPIConfig(filter_kernel="auto")`` keeps XLA's lookup (with one warning) and
-``filter_kernel="native"`` raises :class:`NativeBuildError`.
+``MPPIConfig(lookup_kernel="auto")`` keeps XLA's lookup (with one warning) and
+``lookup_kernel="native"`` raises :class:`NativeBuildError`.
 
-The kernel serves the kinematic bicycle on a 3-D ``(x, y, theta)`` value grid, periodic
-in theta (the racing BRT); :func:`supports` says whether a model and guard qualify.
+Both read a 3-D ``(x, y, theta)`` value grid, periodic in theta (the racing BRT,
+:func:`supports_grid`); the sample filter serves the kinematic bicycle
+(:func:`supports`).
 """
 
 from __future__ import annotations
@@ -37,12 +40,13 @@ import numpy as np
 from dualguard.grid import EDGE_TOLERANCE
 
 SOURCE = pathlib.Path(__file__).with_name("native_filter.cc")
-TARGET = "dualguard_sample_filter"
-FILTER_KERNELS = ("auto", "xla", "native")
+FILTER_TARGET = "dualguard_sample_filter"
+VALUE_TARGET = "dualguard_value_lookup"
+LOOKUP_KERNELS = ("auto", "xla", "native")
 
 
 class NativeBuildError(RuntimeError):
-    """The CPU sample filter could not be compiled or loaded."""
+    """The CPU kernels could not be compiled or loaded."""
 
 
 def compiler() -> str | None:
@@ -108,7 +112,7 @@ def build(cxx: str | None = None, directory: pathlib.Path | None = None) -> path
         fd, partial = tempfile.mkstemp(prefix=".sample_filter-", suffix=".so", dir=directory)
         os.close(fd)
     except OSError as err:
-        raise NativeBuildError(f"{directory}: cannot write the compiled filter there ({err.strerror})") from None
+        raise NativeBuildError(f"{directory}: cannot write the compiled kernels there ({err.strerror})") from None
     try:
         try:
             run = subprocess.run([cxx, *flags, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", partial],
@@ -138,11 +142,12 @@ def load() -> pathlib.Path:
     path = build()
     try:
         library = ctypes.cdll.LoadLibrary(str(path))
-        handler = library.DualguardSampleFilter
+        handlers = {FILTER_TARGET: library.DualguardSampleFilter, VALUE_TARGET: library.DualguardValueLookup}
     except (OSError, AttributeError) as err:
-        raise NativeBuildError(f"{path}: cannot load the compiled filter ({err})") from None
-    if not _LIBRARIES:  # the target is registered once; a rebuilt library serves the same code
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handler), platform="cpu")
+        raise NativeBuildError(f"{path}: cannot load the compiled kernels ({err})") from None
+    if not _LIBRARIES:  # the targets are registered once; a rebuilt library serves the same code
+        for target, handler in handlers.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
     _LIBRARIES.append(library)
     return path
 
@@ -153,20 +158,61 @@ def available() -> bool:
     try:
         load()
     except NativeBuildError as err:
-        warnings.warn(f"dualguard: the CPU sample filter uses XLA's lookup instead of the compiled "
-                      f"kernel: {err}", RuntimeWarning, stacklevel=2)
+        warnings.warn(f"dualguard: the CPU rollout reads the value grid with XLA's lookup instead of the "
+                      f"compiled kernels: {err}", RuntimeWarning, stacklevel=2)
         return False
     return True
 
 
+def supports_grid(guard) -> bool:
+    """Whether the kernels read this guard: a ``(x, y, theta)`` value grid, periodic in
+    theta only, with the value's gradient."""
+    spec = guard.spec
+    return spec.ndim == 3 and tuple(spec.periodic) == (False, False, True) and guard.field.channels == 4
+
+
 def supports(model, guard) -> bool:
-    """Whether the kernel computes this filter: the kinematic bicycle's ``u*_safe`` on a
-    ``(x, y, theta)`` value grid, periodic in theta only, with the value's gradient."""
+    """Whether the sample filter's kernel computes this filter: the kinematic bicycle's
+    ``u*_safe`` on a grid of :func:`supports_grid`."""
     from dualguard.dynamics import KinematicBicycle
 
-    spec = guard.spec
-    return (isinstance(model, KinematicBicycle) and spec.ndim == 3 and tuple(spec.periodic) == (False, False, True)
-            and guard.field.channels == 4)
+    return isinstance(model, KinematicBicycle) and supports_grid(guard)
+
+
+def _grid_attributes(guard) -> tuple:
+    """The FFI attributes that locate a query in ``guard``'s table."""
+    spec, f32 = guard.spec, np.float32
+    return (("lo0", f32(spec.lo[0])), ("lo1", f32(spec.lo[1])), ("lo2", f32(spec.lo[2])),
+            ("inv0", f32(1.0 / spec.spacing[0])), ("inv1", f32(1.0 / spec.spacing[1])),
+            ("inv2", f32(1.0 / spec.spacing[2])),
+            ("n0", np.int64(spec.shape[0])), ("n1", np.int64(spec.shape[1])), ("n2", np.int64(spec.shape[2])),
+            ("edge_tolerance", f32(EDGE_TOLERANCE)), ("outside", f32(guard.field.outside[0])))
+
+
+def _call(target: str, attributes: tuple, guard, parts) -> tuple:
+    """The kernel ``target`` on ``parts`` broadcast to one shape."""
+    load()
+    parts = [jnp.asarray(a, jnp.float32) for a in parts]
+    shape = jnp.broadcast_shapes(*(p.shape for p in parts))
+    return _kernel(target, attributes)(guard.field.table, *(jnp.broadcast_to(p, shape) for p in parts))
+
+
+def value_lookup(guard, x) -> jax.Array:
+    """``V`` at ``x``, on the CPU kernel: :meth:`dualguard.grid.ValueGrid.value_parts`
+    to the rounding of its sums.
+
+    Args:
+        guard: a :class:`~dualguard.grid.ValueGrid` of :func:`supports_grid`.
+        x: ``(x, y, theta)`` arrays of one shape ``(...)`` (or scalars).
+
+    Returns:
+        ``V (...)``; the outside value off the grid and at a non-finite state.
+
+    Raises:
+        NativeBuildError: the kernel cannot be built (:func:`load`).
+    """
+    (value,) = _call(VALUE_TARGET, _grid_attributes(guard), guard, x)
+    return value
 
 
 def sample_filter(model, guard, threshold: float, x, u) -> tuple[tuple, jax.Array]:
@@ -186,35 +232,27 @@ def sample_filter(model, guard, threshold: float, x, u) -> tuple[tuple, jax.Arra
     Raises:
         NativeBuildError: the kernel cannot be built (:func:`load`).
     """
-    load()
-    spec = guard.spec
-    f32 = np.float32
-    (steer_lo, steer_hi), (v_lo, v_hi) = model.steer_range, model.speed_range
-    attributes = (("lo0", f32(spec.lo[0])), ("lo1", f32(spec.lo[1])), ("lo2", f32(spec.lo[2])),
-                  ("inv0", f32(1.0 / spec.spacing[0])), ("inv1", f32(1.0 / spec.spacing[1])),
-                  ("inv2", f32(1.0 / spec.spacing[2])),
-                  ("n0", np.int64(spec.shape[0])), ("n1", np.int64(spec.shape[1])), ("n2", np.int64(spec.shape[2])),
-                  ("edge_tolerance", f32(EDGE_TOLERANCE)),
-                  ("threshold", f32(threshold)), ("outside", f32(guard.field.outside[0])),
-                  ("v_lo", f32(v_lo)), ("v_hi", f32(v_hi)), ("steer_lo", f32(steer_lo)), ("steer_hi", f32(steer_hi)),
-                  ("tan_lo", f32(math.tan(steer_lo))), ("tan_hi", f32(math.tan(steer_hi))),
-                  ("wheelbase", f32(model.wheelbase)))
-    parts = [jnp.asarray(a, jnp.float32) for a in (*x, *u)]
-    shape = jnp.broadcast_shapes(*(p.shape for p in parts))
-    speed, steer, filtered = _kernel(attributes)(guard.field.table, *(jnp.broadcast_to(p, shape) for p in parts))
+    (steer_lo, steer_hi), (v_lo, v_hi), f32 = model.steer_range, model.speed_range, np.float32
+    attributes = _grid_attributes(guard) + (
+        ("threshold", f32(threshold)), ("v_lo", f32(v_lo)), ("v_hi", f32(v_hi)), ("steer_lo", f32(steer_lo)),
+        ("steer_hi", f32(steer_hi)), ("tan_lo", f32(math.tan(steer_lo))), ("tan_hi", f32(math.tan(steer_hi))),
+        ("wheelbase", f32(model.wheelbase)))
+    speed, steer, filtered = _call(FILTER_TARGET, attributes, guard, (*x, *u))
     return (speed, steer), filtered
 
 
 @functools.lru_cache(maxsize=64)
-def _kernel(attributes: tuple):
-    """The FFI call for one grid and model, batched by hand: a vmapped call runs the
-    kernel once on all lanes' samples (flattened), the table not copied per lane."""
+def _kernel(target: str, attributes: tuple):
+    """The FFI call of ``target`` for one grid (and model), batched by hand: a vmapped
+    call runs the kernel once on all lanes' samples (flattened), the table not copied
+    per lane. Its outputs: the sample filter's speed, steering and flag, or ``V``."""
+    filtering = target == FILTER_TARGET
 
     @jax.custom_batching.custom_vmap
     def call(table, *parts):
         out = jax.ShapeDtypeStruct(parts[0].shape, jnp.float32)
-        flag = jax.ShapeDtypeStruct(parts[0].shape, jnp.bool_)
-        return tuple(jax.ffi.ffi_call(TARGET, (out, out, flag))(table, *parts, **dict(attributes)))
+        shapes = (out, out, jax.ShapeDtypeStruct(parts[0].shape, jnp.bool_)) if filtering else (out,)
+        return tuple(jax.ffi.ffi_call(target, shapes)(table, *parts, **dict(attributes)))
 
     @call.def_vmap
     def batched(axis_size, in_batched, table, *parts):
@@ -223,6 +261,6 @@ def _kernel(attributes: tuple):
             outs = jax.lax.map(lambda args: call(*args), (table, *parts))
         else:
             outs = tuple(o.reshape(parts[0].shape) for o in call(table, *(p.reshape(-1) for p in parts)))
-        return outs, (True, True, True)
+        return outs, tuple(True for _ in outs)
 
     return call

@@ -1,6 +1,7 @@
-"""The CPU sample filter's compiled kernel (``dualguard.native``) against XLA's lookup: the
-same filtered controls and flags, the same plans, batched by ``vmap``, and the errors of
-its build and of the settings it does not serve."""
+"""The CPU rollout's compiled kernels (``dualguard.native``: the sample filter and the
+lookup of ``V``) against XLA's lookup: the same filtered controls and flags, the same
+values, the same plans, batched by ``vmap``, and the errors of their build and of the
+settings they do not serve."""
 
 from __future__ import annotations
 
@@ -86,6 +87,32 @@ def test_kernel_filters_as_the_xla_lookup():
                                                             == np.asarray(u[0])[~ref_filtered]).all()
 
 
+def test_value_kernel_reads_as_the_xla_lookup():
+    guard = _guard()
+    x, _ = _samples(20_000)
+    value = np.asarray(jax.jit(lambda x: native.value_lookup(guard, x))(x))
+    ref = np.asarray(guard.value_parts(x))
+    outside = ref == -2.0
+    assert 0.05 < outside.mean() < 0.9 and outside[:18].all()  # off the grid and non-finite states
+    np.testing.assert_array_equal(value[outside], ref[outside])
+    np.testing.assert_allclose(value, ref, rtol=0, atol=1e-6)
+    assert np.ptp(ref[~outside]) > 0.5  # a varied field, not a constant
+
+
+def test_vmapped_value_kernel_runs_all_lanes_and_a_table_per_lane():
+    guards = [_guard(seed) for seed in range(3)]
+    (x, y, th), _ = _samples(600)
+    xs = (x.reshape(3, 200), y.reshape(3, 200), th.reshape(3, 200))
+    shared = jax.jit(jax.vmap(lambda x: native.value_lookup(guards[0], x)))(xs)
+    stacked = jax.tree.map(lambda *t: jnp.stack(t), *guards)
+    per_lane = jax.jit(jax.vmap(native.value_lookup))(stacked, xs)
+    for lane in range(3):
+        x_lane = tuple(a[lane] for a in xs)
+        np.testing.assert_array_equal(shared[lane], native.value_lookup(guards[0], x_lane))
+        np.testing.assert_array_equal(per_lane[lane], native.value_lookup(guards[lane], x_lane))
+    assert not np.array_equal(per_lane[1], shared[1])
+
+
 def test_vmapped_kernel_runs_all_lanes_and_a_table_per_lane():
     guards = [_guard(seed) for seed in range(3)]
     (x, y, th), u = _samples(600)
@@ -114,40 +141,57 @@ def oval():
     return racing.load_setup("oval", racing.BrtSettings(resolution=0.2, headings=16), log=lambda m: None)
 
 
-def test_plans_with_the_kernel_equal_plans_with_xla(oval):
+@pytest.mark.parametrize("name, reads", [("dualguard", (True, False)), ("brt_penalty", (False, True)),
+                                         ("shield_mppi", (False, True)), ("traced", (True, True))])
+def test_plans_with_the_kernel_equal_plans_with_xla(oval, name, reads):
+    """Chained plans on either lookup agree, for each read the kernels take over: the
+    sample filter (dualguard), the BRT and Shield costs' ``V``, and all of them at once
+    with traced switches (the closed loop's batch of controllers)."""
     setup = oval
     x0 = jnp.asarray(setup.track.start_pose, jnp.float32)
+    switches = None
+    if name == "traced":
+        name, switches = "dualguard", mppi.Switches.of(controllers.controller_config("shield_mppi", setup.base_config))
     plans = {}
     for kind in ("xla", "native"):
-        cfg = controllers.controller_config("dualguard", setup.base_config.with_(samples=256, horizon=30,
-                                                                                backend="scan", filter_kernel=kind))
-        assert mppi.uses_native_filter(cfg, setup.guard) == (kind == "native")
+        cfg = controllers.controller_config(name, setup.base_config.with_(samples=256, horizon=30,
+                                                                         backend="scan", lookup_kernel=kind))
+        expected = reads if kind == "native" else (False, False)
+        assert mppi.native_lookups(cfg, setup.guard, switches) == expected
         step = jax.jit(functools.partial(mppi.plan, cfg))
         state, out = mppi.init(cfg, jax.random.PRNGKey(3)), []
         for _ in range(4):
-            state, u, info = step(state, x0 + jnp.asarray([0.05, 0.0, 0.1]), setup.guard, setup.task)
-            out.append((np.asarray(u), float(info.filter_fraction), np.asarray(state.nominal)))
+            state, u, info = step(state, x0 + jnp.asarray([0.05, 0.0, 0.1]), setup.guard, setup.task, switches)
+            out.append((np.asarray(u), float(info.filter_fraction), np.asarray(state.nominal), np.asarray(info.costs)))
         plans[kind] = out
-    assert any(f > 0 for _, f, _ in plans["xla"])  # the filter acted
-    for (u_x, f_x, n_x), (u_n, f_n, n_n) in zip(plans["xla"], plans["native"]):
+    if reads[0] and switches is None:
+        assert any(f > 0 for _, f, _, _ in plans["xla"])  # the filter acted
+    for (u_x, f_x, n_x, c_x), (u_n, f_n, n_n, c_n) in zip(plans["xla"], plans["native"]):
         np.testing.assert_allclose(u_n, u_x, atol=1e-5)
         np.testing.assert_allclose(n_n, n_x, atol=1e-5)
+        np.testing.assert_allclose(c_n, c_x, rtol=1e-5)
         assert abs(f_n - f_x) < 1e-3
 
 
 def test_settings_the_kernel_does_not_serve_are_refused():
-    with pytest.raises(ValueError, match="unknown filter_kernel 'gpu'; valid: auto, xla, native"):
-        mppi.MPPIConfig(model=MODEL, filter_kernel="gpu")
+    with pytest.raises(ValueError, match="unknown lookup_kernel 'gpu'; valid: auto, xla, native"):
+        mppi.MPPIConfig(model=MODEL, lookup_kernel="gpu")
     with pytest.raises(ValueError, match="serves the kinematic bicycle, not DubinsCar"):
-        mppi.MPPIConfig(model=DubinsCar(), noise_std=(0.3,), filter_kernel="native")
+        mppi.MPPIConfig(model=DubinsCar(), noise_std=(0.3,), lookup_kernel="native")
     planar = GridSpec(lo=(0.0, 0.0, 0.0), spacing=(0.1, 0.1, 0.1), shape=(4, 4, 4), periodic=(False, False, False))
     flat_guard = ValueGrid.from_values(planar, np.ones((4, 4, 4)))
-    cfg = mppi.MPPIConfig(model=MODEL, filter_samples=True, filter_kernel="native")
-    with pytest.raises(ValueError, match="periodic in theta only"):
-        mppi.uses_native_filter(cfg, flat_guard)
-    assert not mppi.uses_native_filter(cfg.with_(filter_kernel="auto"), flat_guard)
-    assert not mppi.uses_native_filter(cfg.with_(filter_kernel="xla"), _guard())
-    assert mppi.uses_native_filter(cfg.with_(filter_kernel="auto"), _guard())
+    cfg = mppi.MPPIConfig(model=MODEL, filter_samples=True, lookup_kernel="native")
+    for reading in (cfg, cfg.with_(filter_samples=False, cost_source="brt")):
+        with pytest.raises(ValueError, match="periodic in theta only"):
+            mppi.native_lookups(reading, flat_guard)
+    assert mppi.native_lookups(cfg.with_(filter_samples=False), flat_guard) == (False, False)  # reads no grid
+    assert mppi.native_lookups(cfg.with_(lookup_kernel="auto"), flat_guard) == (False, False)
+    assert mppi.native_lookups(cfg.with_(lookup_kernel="xla"), _guard()) == (False, False)
+    assert mppi.native_lookups(cfg.with_(lookup_kernel="auto"), _guard()) == (True, False)
+    assert mppi.native_lookups(cfg.with_(lookup_kernel="auto", cost_source="shield"), _guard()) == (True, True)
+    # The Dubins car's filter stays on XLA; its costs' V is read by the kernel.
+    dubins = mppi.MPPIConfig(model=DubinsCar(), noise_std=(0.3,), filter_samples=True, cost_source="brt")
+    assert mppi.native_lookups(dubins, _guard()) == (False, True)
 
 
 def test_build_errors_name_the_compiler_and_leave_no_file(tmp_path):
@@ -177,9 +221,9 @@ def test_without_a_compiler_auto_falls_back_and_native_says_why(tmp_path):
         "from dualguard.dynamics import KinematicBicycle\n"
         "from tests.test_native_filter import _guard\n"
         "cfg = mppi.MPPIConfig(model=KinematicBicycle(), filter_samples=True)\n"
-        "print('auto', mppi.uses_native_filter(cfg, _guard()), mppi.uses_native_filter(cfg, _guard()))\n"
+        "print('auto', mppi.native_lookups(cfg, _guard()), mppi.native_lookups(cfg, _guard()))\n"
         "try:\n"
-        "    mppi.uses_native_filter(cfg.with_(filter_kernel='native'), _guard())\n"
+        "    mppi.native_lookups(cfg.with_(lookup_kernel='native'), _guard())\n"
         "except native.NativeBuildError as err:\n"
         "    print('native', err)\n")
     env = dict(os.environ, CXX="/bin/false", DUALGUARD_NATIVE_DIR=str(tmp_path), JAX_PLATFORMS="cpu")
@@ -187,29 +231,33 @@ def test_without_a_compiler_auto_falls_back_and_native_says_why(tmp_path):
                          cwd=os.path.dirname(os.path.dirname(__file__)))
     assert run.returncode == 0, run.stderr
     lines = run.stdout.splitlines()
-    assert lines[0] == "auto False False"
+    assert lines[0] == "auto (False, False) (False, False)"
     assert lines[1].startswith("native /bin/false failed on native_filter.cc (exit 1)")
-    assert run.stderr.count("uses XLA's lookup instead of the compiled kernel") == 1
+    assert run.stderr.count("with XLA's lookup instead of the compiled kernels") == 1
 
 
-def test_bench_rows_say_which_filter_ran(tmp_path, monkeypatch, capsys):
+def test_bench_rows_say_which_lookup_ran(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DUALGUARD_CACHE", str(tmp_path / "cache"))
     assert main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
-                 "--controllers", "obs_penalty,dualguard", "--samples", "16", "--horizons", "4", "--repeats", "2",
-                 "--inner-steps", "0", "--sample-devices", "1", "--filter-kernels", "xla", "native"]) == 0
+                 "--controllers", "obs_penalty,brt_penalty,dualguard", "--samples", "16", "--horizons", "4",
+                 "--repeats", "2", "--inner-steps", "0", "--sample-devices", "1", "--lookup-kernels", "xla",
+                 "native"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
-    assert sorted((r["controller"], r["filter_kernel"] or "-") for r in rows) == [
-        ("dualguard", "native"), ("dualguard", "xla"), ("obs_penalty", "-"), ("obs_penalty", "-")]
+    assert sorted((r["controller"], r["lookup_kernel"] or "-") for r in rows) == [
+        ("brt_penalty", "native"), ("brt_penalty", "xla"), ("dualguard", "native"), ("dualguard", "xla"),
+        ("obs_penalty", "-"), ("obs_penalty", "-")]
 
 
 def test_the_scalar_loop_filters_as_the_xla_lookup(tmp_path):
-    """The kernel built without AVX2 (the loop a CPU without it compiles) passes the
-    lookup test above, in a fresh process that builds it."""
+    """The kernels built without AVX2 (the loop a CPU without it compiles) pass the
+    lookup tests above, in a fresh process that builds them."""
     script = (
         "from dualguard import native\n"
         "native._vector_flags = lambda: []\n"
         "from tests.test_native_filter import test_kernel_filters_as_the_xla_lookup as check\n"
+        "from tests.test_native_filter import test_value_kernel_reads_as_the_xla_lookup as check_value\n"
         "check()\n"
+        "check_value()\n"
         "print(native.load().name)\n")
     env = dict(os.environ, DUALGUARD_NATIVE_DIR=str(tmp_path), JAX_PLATFORMS="cpu")
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,

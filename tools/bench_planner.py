@@ -47,8 +47,8 @@ class PlannerBench:
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
     """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
-    filter_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
-    """How the scan rollout's sample filter reads the value grid on a CPU (`MPPIConfig.filter_kernel`): 'auto' (the compiled kernel of `dualguard.native` where it can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `filter_kernel` ('native' or 'xla'; null for a controller without the sample filter or on a Pallas backend)."""
+    lookup_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
+    """How the scan rollout reads the value grid on a CPU, in the sample filter and the BRT and Shield costs (`MPPIConfig.lookup_kernel`): 'auto' (the compiled kernels of `dualguard.native` where they can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `lookup_kernel` ('native' where a kernel read the grid, else 'xla'; null for a controller that reads no grid in its rollout, or on a Pallas backend)."""
     record: bool = False
     """Keep every sample's trajectory in the plan info (a viewer needs it, a controller not)."""
     inner_steps: int = 20
@@ -105,17 +105,17 @@ class PlannerBench:
                 placed_args[split] = placement.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
-            kinds = self.filter_kernels if not kernel else ("auto",)
+            kinds = self.lookup_kernels if not kernel else ("auto",)
             variants = [(name, block, graphs, wait, kind) for block in blocks for graphs in graph_modes
                         for wait in self.waits for kind in kinds for name in names]
-            steps, calls, chains, resolved, filter_kernel = {}, {}, {}, {}, {}
+            steps, calls, chains, resolved, lookup_kernel = {}, {}, {}, {}, {}
             for name, block, graphs, wait, kind in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
                                                                      block=block, record=self.record,
-                                                                     filter_kernel=kind))
+                                                                     lookup_kernel=kind))
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 resolved[name, block] = cfg.program_samples
-                filter_kernel[name, kind] = _filter_kernel_of(cfg, guard)
+                lookup_kernel[name, kind] = _lookup_kernel_of(cfg, guard)
                 executable = (name, block, graphs, wait == "pinned", kind)
                 if executable not in steps:
                     steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
@@ -132,7 +132,7 @@ class PlannerBench:
             for name, block, graphs, wait, kind in variants:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
                        "block": resolved[name, block] if kernel else None,
-                       "filter_kernel": filter_kernel[name, kind], "cuda_graphs": graphs, "wait": wait,
+                       "lookup_kernel": lookup_kernel[name, kind], "cuda_graphs": graphs, "wait": wait,
                        "record": self.record, "cpu_cores": dev["cpu_count"],
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
                        "sample_devices": len(split) if split else 1, "platform": dev["backend"],
@@ -149,12 +149,13 @@ class PlannerBench:
         return 0
 
 
-def _filter_kernel_of(cfg, guard) -> str | None:
-    """Which sample filter ``cfg``'s plan runs on this machine: 'native', 'xla', or None
-    (no sample filter, or the Pallas kernel's own lookup)."""
-    if not cfg.filter_samples or cfg.resolved_backend() != "scan":
+def _lookup_kernel_of(cfg, guard) -> str | None:
+    """What reads the value grid in ``cfg``'s rollouts on this machine: 'native' (a kernel
+    of `dualguard.native`, for the sample filter or the cost), 'xla', or None (no read in
+    the rollout, or the Pallas kernel's own lookup)."""
+    if not (cfg.filter_samples or cfg.cost_source in ("brt", "shield")) or cfg.resolved_backend() != "scan":
         return None
-    return "native" if mppi.uses_native_filter(cfg, guard) and jax.default_backend() == "cpu" else "xla"
+    return "native" if any(mppi.native_lookups(cfg, guard)) and jax.default_backend() == "cpu" else "xla"
 
 
 # PlannerBench's racing-only options (field -> option), refused with --task nav.
@@ -232,8 +233,8 @@ def _planner_setup(task_name: str, track: str, resolution: float = 0.05, heading
 
 
 def _print_planner(rows):
-    print_table(["controller", "K", "H", "backend", "block", "filter", "CUDA graphs", "wait", "median ms", "p90 ms",
+    print_table(["controller", "K", "H", "backend", "block", "lookup", "CUDA graphs", "wait", "median ms", "p90 ms",
                  "in-loop ms"],
                 [[r["controller"], str(r["samples"]), str(r["horizon"]), r["backend"], str(r["block"] or "-"),
-                  r["filter_kernel"] or "-", "yes" if r["cuda_graphs"] else "no", r["wait"], f"{r['median_ms']:.3f}",
+                  r["lookup_kernel"] or "-", "yes" if r["cuda_graphs"] else "no", r["wait"], f"{r['median_ms']:.3f}",
                   f"{r['p90_ms']:.3f}", f"{r.get('device_ms', float('nan')):.3f}"] for r in rows])

@@ -16,6 +16,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <string>
+#include <utility>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -191,27 +192,32 @@ ffi::Error ValueLookup(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ff
   return ffi::Error::Success();
 }
 
+// The attributes of Grid (dualguard.native._grid_attributes), after a binding's arguments.
+template <typename Binding>
+auto GridAttributes(Binding binding) {
+  return std::move(binding).template Attr<float>("lo0")
+      .template Attr<float>("lo1")
+      .template Attr<float>("lo2")
+      .template Attr<float>("inv0")
+      .template Attr<float>("inv1")
+      .template Attr<float>("inv2")
+      .template Attr<int64_t>("n0")
+      .template Attr<int64_t>("n1")
+      .template Attr<int64_t>("n2")
+      .template Attr<float>("edge_tolerance")
+      .template Attr<float>("outside");
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DualguardSampleFilter, SampleFilter,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // table
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // theta
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // speed
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // steering
-                                  .Attr<float>("lo0")
-                                  .Attr<float>("lo1")
-                                  .Attr<float>("lo2")
-                                  .Attr<float>("inv0")
-                                  .Attr<float>("inv1")
-                                  .Attr<float>("inv2")
-                                  .Attr<int64_t>("n0")
-                                  .Attr<int64_t>("n1")
-                                  .Attr<int64_t>("n2")
-                                  .Attr<float>("edge_tolerance")
-                                  .Attr<float>("outside")
+                              GridAttributes(ffi::Ffi::Bind()
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // table
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // x
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // y
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // theta
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // speed
+                                                 .Arg<ffi::Buffer<ffi::F32>>())  // steering
                                   .Attr<float>("threshold")
                                   .Attr<float>("v_lo")
                                   .Attr<float>("v_hi")
@@ -225,20 +231,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DualguardSampleFilter, SampleFilter,
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DualguardValueLookup, ValueLookup,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // table
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // x
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // theta
-                                  .Attr<float>("lo0")
-                                  .Attr<float>("lo1")
-                                  .Attr<float>("lo2")
-                                  .Attr<float>("inv0")
-                                  .Attr<float>("inv1")
-                                  .Attr<float>("inv2")
-                                  .Attr<int64_t>("n0")
-                                  .Attr<int64_t>("n1")
-                                  .Attr<int64_t>("n2")
-                                  .Attr<float>("edge_tolerance")
-                                  .Attr<float>("outside")
+                              GridAttributes(ffi::Ffi::Bind()
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // table
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // x
+                                                 .Arg<ffi::Buffer<ffi::F32>>()   // y
+                                                 .Arg<ffi::Buffer<ffi::F32>>())  // theta
                                   .Ret<ffi::Buffer<ffi::F32>>());

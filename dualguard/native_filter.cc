@@ -117,6 +117,18 @@ inline void Locate(const Grid& g, const float* T, const float* X, const float* Y
   }
 }
 
+// Calls visit(cells, j, i) for every sample i, at position j of its chunk's cells.
+template <typename Visit>
+inline void ForEachSample(const Grid& g, const float* T, const float* X, const float* Y, const float* TH, size_t k,
+                          Visit visit) {
+  Cells c;
+  for (size_t start = 0; start < k; start += kChunk) {
+    const size_t m = std::min(kChunk, k - start);
+    Locate(g, T, X, Y, TH, start, m, c);
+    for (size_t j = 0; j < m; ++j) visit(c, j, start + j);
+  }
+}
+
 ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ffi::Buffer<ffi::F32> py,
                         ffi::Buffer<ffi::F32> pth, ffi::Buffer<ffi::F32> speed, ffi::Buffer<ffi::F32> steer,
                         float lo0, float lo1, float lo2, float inv0, float inv1, float inv2, int64_t n0,
@@ -136,30 +148,24 @@ ffi::Error SampleFilter(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, f
   float *O0 = speed_out->typed_data(), *O1 = steer_out->typed_data();
   bool* F = filtered_out->typed_data();
   const int64_t s0 = g.s0(), s1 = g.s1();
-  Cells c;
-  for (size_t start = 0; start < k; start += kChunk) {
-    const size_t m = std::min(kChunk, k - start);
-    Locate(g, T, X, Y, TH, start, m, c);
-    for (size_t j = 0; j < m; ++j) {
-      const size_t i = start + j;
-      float a[4];
-      interpolate(T + c.cell[j], s0, s1, c.f0[j], c.f1[j], c.f2[j], a);
-      const float v = c.inside[j] ? a[0] : outside;
-      const bool filtered = v <= threshold;
-      float u0 = U0[i], u1 = U1[i];
-      if (filtered) {
-        const float gx = c.inside[j] ? a[1] : 0.f, gy = c.inside[j] ? a[2] : 0.f, gth = c.inside[j] ? a[3] : 0.f;
-        // grad . f = V (gx cos + gy sin + gth tan(delta) / L) + grad . d
-        u1 = gth >= 0 ? steer_hi : steer_lo;
-        const float turn = (gth >= 0 ? gth * tan_hi : gth * tan_lo) / wheelbase;
-        const float bracket = gx * std::cos(TH[i]) + gy * std::sin(TH[i]) + turn;
-        u0 = bracket >= 0 ? v_hi : v_lo;
-      }
-      O0[i] = u0;
-      O1[i] = u1;
-      F[i] = filtered;
+  ForEachSample(g, T, X, Y, TH, k, [&](const Cells& c, size_t j, size_t i) {
+    float a[4];
+    interpolate(T + c.cell[j], s0, s1, c.f0[j], c.f1[j], c.f2[j], a);
+    const float v = c.inside[j] ? a[0] : outside;
+    const bool filtered = v <= threshold;
+    float u0 = U0[i], u1 = U1[i];
+    if (filtered) {
+      const float gx = c.inside[j] ? a[1] : 0.f, gy = c.inside[j] ? a[2] : 0.f, gth = c.inside[j] ? a[3] : 0.f;
+      // grad . f = V (gx cos + gy sin + gth tan(delta) / L) + grad . d
+      u1 = gth >= 0 ? steer_hi : steer_lo;
+      const float turn = (gth >= 0 ? gth * tan_hi : gth * tan_lo) / wheelbase;
+      const float bracket = gx * std::cos(TH[i]) + gy * std::sin(TH[i]) + turn;
+      u0 = bracket >= 0 ? v_hi : v_lo;
     }
-  }
+    O0[i] = u0;
+    O1[i] = u1;
+    F[i] = filtered;
+  });
   return ffi::Error::Success();
 }
 
@@ -176,19 +182,14 @@ ffi::Error ValueLookup(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ff
   const float *X = px.typed_data(), *Y = py.typed_data(), *TH = pth.typed_data();
   float* V = value_out->typed_data();
   const int64_t s0 = g.s0(), s1 = g.s1();
-  Cells c;
-  for (size_t start = 0; start < k; start += kChunk) {
-    const size_t m = std::min(kChunk, k - start);
-    Locate(g, T, X, Y, TH, start, m, c);
-    for (size_t j = 0; j < m; ++j) {
-      const float* r = T + c.cell[j];
-      const float f0 = c.f0[j], f1 = c.f1[j], f2 = c.f2[j];
-      const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
-      const float lower = w00 * r[0] + w01 * r[s1] + w10 * r[s0] + w11 * r[s0 + s1];
-      const float upper = w00 * r[4] + w01 * r[s1 + 4] + w10 * r[s0 + 4] + w11 * r[s0 + s1 + 4];
-      V[start + j] = c.inside[j] ? (1 - f2) * lower + f2 * upper : outside;
-    }
-  }
+  ForEachSample(g, T, X, Y, TH, k, [&](const Cells& c, size_t j, size_t i) {
+    const float* r = T + c.cell[j];
+    const float f0 = c.f0[j], f1 = c.f1[j], f2 = c.f2[j];
+    const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
+    const float lower = w00 * r[0] + w01 * r[s1] + w10 * r[s0] + w11 * r[s0 + s1];
+    const float upper = w00 * r[4] + w01 * r[s1 + 4] + w10 * r[s0 + 4] + w11 * r[s0 + s1 + 4];
+    V[i] = c.inside[j] ? (1 - f2) * lower + f2 * upper : outside;
+  });
   return ffi::Error::Success();
 }
 

@@ -154,7 +154,7 @@ class MPPIConfig:
     @property
     def uses_guard(self) -> bool:
         """Whether the value function is read at all."""
-        return self.filter_samples or self.filter_output or self.cost_source in ("brt", "shield")
+        return self.filter_samples or self.filter_output or cost_reads_value(self)
 
     @property
     def program_samples(self) -> int:
@@ -374,8 +374,7 @@ def native_lookups(config: MPPIConfig, guard: ValueGrid | None, switches: Switch
         ValueError: ``native`` for a guard the kernels do not serve.
         dualguard.native.NativeBuildError: ``native`` and the kernels cannot be built.
     """
-    filtering = config.filter_samples
-    costing = switches is not None or config.cost_source in ("brt", "shield")
+    filtering, costing = config.filter_samples, cost_reads_value(config, switches)
     kind = config.lookup_kernel
     if kind == "xla" or guard is None or not (filtering or costing):
         return False, False
@@ -388,6 +387,12 @@ def native_lookups(config: MPPIConfig, guard: ValueGrid | None, switches: Switch
     elif not (jax.default_backend() == "cpu" and native.available()):
         return False, False
     return filtering and native.supports(config.model, guard), costing
+
+
+def cost_reads_value(config: MPPIConfig, switches: Switches | None = None) -> bool:
+    """Whether a rollout's stage cost reads ``V``: a BRT or Shield cost, or traced
+    switches (which may select either)."""
+    return switches is not None or config.cost_source in ("brt", "shield")
 
 
 def _value_parts(guard: ValueGrid, x, native_value: bool):
@@ -430,7 +435,7 @@ def arrival_cost(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v
     """
     cost = task.stage_cost(x, u)
     sources = COST_SOURCES if switches is not None else (config.cost_source,)
-    v = _value_parts(guard, x, native_value) if {"brt", "shield"} & set(sources) else v_prev
+    v = _value_parts(guard, x, native_value) if cost_reads_value(config, switches) else v_prev
     terms = {"none": 0.0}
     if "obs" in sources:
         terms["obs"] = jnp.where(task.failure_margin(x) <= 0, config.penalty, 0.0)

@@ -30,9 +30,17 @@ namespace {
 
 inline float clampf(float v, float lo, float hi) { return std::min(std::max(v, lo), hi); }
 
+// The bilinear weights of a cell's corners (00, 01, 10, 11) in (x, y) at fractions f0, f1.
+struct CornerWeights {
+  float w00, w01, w10, w11;
+  CornerWeights(float f0, float f1)
+      : w00((1 - f0) * (1 - f1)), w01((1 - f0) * f1), w10(f0 * (1 - f1)), w11(f0 * f1) {}
+};
+
 // Interpolates the 4 channels of the cell starting at `c` with fractions f0, f1, f2.
 inline void interpolate(const float* c, int64_t s0, int64_t s1, float f0, float f1, float f2, float out[4]) {
-  const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
+  const CornerWeights w(f0, f1);
+  const float w00 = w.w00, w01 = w.w01, w10 = w.w10, w11 = w.w11;
 #if defined(__AVX2__) && defined(__FMA__)
   __m256 acc = _mm256_mul_ps(_mm256_set1_ps(w00), _mm256_loadu_ps(c));
   acc = _mm256_fmadd_ps(_mm256_set1_ps(w01), _mm256_loadu_ps(c + s1), acc);
@@ -67,7 +75,7 @@ ffi::Error Check(const char* name, const Grid& g, size_t table_size, size_t k, s
     return ffi::Error::InvalidArgument(std::string(name) + ": the value table has more than 2^31 floats");
   }
   for (size_t n : sizes) {
-    if (n != k) return ffi::Error::InvalidArgument(std::string(name) + ": state and control arrays differ in size");
+    if (n != k) return ffi::Error::InvalidArgument(std::string(name) + ": its input arrays differ in size");
   }
   return ffi::Error::Success();
 }
@@ -184,10 +192,10 @@ ffi::Error ValueLookup(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> px, ff
   const int64_t s0 = g.s0(), s1 = g.s1();
   ForEachSample(g, T, X, Y, TH, k, [&](const Cells& c, size_t j, size_t i) {
     const float* r = T + c.cell[j];
-    const float f0 = c.f0[j], f1 = c.f1[j], f2 = c.f2[j];
-    const float w00 = (1 - f0) * (1 - f1), w01 = (1 - f0) * f1, w10 = f0 * (1 - f1), w11 = f0 * f1;
-    const float lower = w00 * r[0] + w01 * r[s1] + w10 * r[s0] + w11 * r[s0 + s1];
-    const float upper = w00 * r[4] + w01 * r[s1 + 4] + w10 * r[s0 + 4] + w11 * r[s0 + s1 + 4];
+    const CornerWeights w(c.f0[j], c.f1[j]);
+    const float f2 = c.f2[j];
+    const float lower = w.w00 * r[0] + w.w01 * r[s1] + w.w10 * r[s0] + w.w11 * r[s0 + s1];
+    const float upper = w.w00 * r[4] + w.w01 * r[s1 + 4] + w.w10 * r[s0 + 4] + w.w11 * r[s0 + s1 + 4];
     V[i] = c.inside[j] ? (1 - f2) * lower + f2 * upper : outside;
   });
   return ffi::Error::Success();

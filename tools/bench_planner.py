@@ -153,7 +153,7 @@ def _lookup_kernel_of(cfg, guard) -> str | None:
     """What reads the value grid in ``cfg``'s rollouts on this machine: 'native' (a kernel
     of `dualguard.native`, for the sample filter or the cost), 'xla', or None (no read in
     the rollout, or the Pallas kernel's own lookup)."""
-    if not (cfg.filter_samples or cfg.cost_source in ("brt", "shield")) or cfg.resolved_backend() != "scan":
+    if not (cfg.filter_samples or mppi.cost_reads_value(cfg)) or cfg.resolved_backend() != "scan":
         return None
     return "native" if any(mppi.native_lookups(cfg, guard)) and jax.default_backend() == "cpu" else "xla"
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from dualguard.dynamics import KinematicBicycle
 from dualguard.files import finite_or_none
+from dualguard.mppi import check_backend
 
 
 class CommandError(Exception):
@@ -106,8 +107,6 @@ def check_blocks(blocks: tuple[int, ...]) -> None:
 def check_backend_option(option: str, backend: str) -> None:
     """:func:`dualguard.mppi.check_backend` as one line naming ``option``."""
     try:
-        from dualguard.mppi import check_backend
-
         check_backend(backend)
     except ValueError as err:
         raise CommandError(f"{option}: {err}") from None

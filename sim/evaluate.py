@@ -8,6 +8,9 @@ randomisation, observation noise, planner noise), so the comparison uses common 
 numbers. Planner compute time is measured separately, per controller, with its static
 configuration on one car, as a car's controller calls it: from the call until ``u`` is
 read on the host (:func:`sim.timing.plan_latencies`, all controllers timed in turn).
+In a multi-process job (``jax.distributed``) the episodes are sharded over every
+process's devices and gathered on each; only process 0 times the planners and
+summarises.
 """
 
 from __future__ import annotations
@@ -99,7 +102,7 @@ class EvalResult:
     """Everything an evaluation produced (host arrays)."""
 
     config: EvalConfig
-    summary: dict
+    summary: dict | None  # None on the processes other than 0 of a multi-process job
     details: dict
     setup: racing.RacingSetup
     planner: mppi.MPPIConfig  # the settings every controller was built from (threshold, K, H, backend)
@@ -141,11 +144,13 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print, progress: bool
         for i, name in enumerate(group):
             runs[name] = jax.tree_util.tree_map(lambda a: a[i * n:(i + 1) * n], out)
     final, records = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *[runs[name] for name in names])
+    details = _details(names, n, final, records, env)
+    if jax.process_index() != 0:  # process 0 of a multi-process job times and summarises
+        return EvalResult(cfg, None, details, setup, base)
     log("  timing each planner for one car...")
     timing = plan_latencies({name: controllers.controller_config(name, base) for name in names}, setup.guard,
                             setup.task, jnp.asarray(setup.track.start_pose, jnp.float32), cfg.timing_repeats,
                             progress, sample_devices)
-    details = _details(names, n, final, records, env)
     summary = summarize(names, details, timing, setup.base_config.model.disturbance_max, env.control_dt)
     summary["comp_time_devices"] = len(sample_devices) if sample_devices else 1
     return EvalResult(cfg, summary, details, setup, base)

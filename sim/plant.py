@@ -51,6 +51,7 @@ for _line in _import_output.getvalue().splitlines():
     if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
         print(_line, file=sys.stderr)
 
+from dualguard import placement
 from models import model_path
 
 IMPLS = ("jax", "warp")
@@ -391,8 +392,10 @@ def load_plant(config: PlantConfig = PlantConfig(), xml: str | None = None) -> P
     substeps(config.control_dt, config.physics_dt)
     ids = _find_ids(m)
     geometry = _measure_geometry(m, ids, config)
-    return Plant(host=HostModel(m), mjx_model=mjx.put_model(m, impl=config.impl), config=config,
-                 ids=ids, geometry=geometry)
+    # On JAX's default device: MJX's own default, the first device of the job, is another
+    # process's in a multi-process job.
+    model = mjx.put_model(m, device=placement.default_device(), impl=config.impl)
+    return Plant(host=HostModel(m), mjx_model=model, config=config, ids=ids, geometry=geometry)
 
 
 def ackermann(plant: Plant, delta: jax.Array) -> jax.Array:

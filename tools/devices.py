@@ -1,7 +1,7 @@
-"""The CPU cores and devices a command runs on: pinning, XLA's CPU thread pool, and the
-devices one car's samples split over (``--cpu-cores``, ``--xla-cpu-threads``,
-``--sample-devices``). Each must take effect before JAX starts, so commands call these
-first."""
+"""The CPU cores and devices a command runs on: pinning, XLA's CPU thread pool, the
+devices one car's samples split over, and the multi-process job an evaluation joins
+(``--cpu-cores``, ``--xla-cpu-threads``, ``--sample-devices``, ``--distributed``). Each
+must take effect before JAX starts, so commands call these first."""
 
 from __future__ import annotations
 
@@ -192,3 +192,34 @@ def first_devices(n: int, option: str = "--sample-devices") -> tuple | None:
     if len(visible) < n:
         raise CommandError(f"{option} {n}: only {len(visible)} {jax.default_backend()} device(s) visible")
     return tuple(visible[:n])
+
+
+def join_job(coordinator: str | None, num_processes: int | None, process_id: int | None) -> None:
+    """Joins a multi-process JAX job (``jax.distributed.initialize``) before JAX starts.
+
+    What is not given comes from ``$JAX_COORDINATOR_ADDRESS`` or the cluster's scheduler
+    (SLURM, Open MPI, Kubernetes, Cloud TPU); a job nothing describes is a CommandError
+    saying which options to pass. CPU devices of different processes exchange arrays over
+    Gloo (JAX's CPU client has no cross-process collectives without it).
+    """
+    import jax
+
+    if coordinator is not None:
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise CommandError(f"--coordinator must be HOST:PORT (a port 1-65535), got {coordinator!r}")
+    if num_processes is not None and num_processes < 1:
+        raise CommandError(f"--num-processes must be at least 1, got {num_processes}")
+    if process_id is not None and (process_id < 0 or (num_processes is not None and process_id >= num_processes)):
+        bound = f" and below --num-processes {num_processes}" if num_processes is not None else ""
+        raise CommandError(f"--process-id must be 0 or more{bound}, got {process_id}")
+    if _jax_started():
+        raise CommandError("--distributed must take effect before JAX starts; it started already")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(coordinator, num_processes, process_id)
+    except ValueError as err:
+        raise CommandError(f"--distributed: JAX could not tell the job ({str(err).rstrip('.')}). Pass "
+                           f"--coordinator HOST:PORT, --num-processes N and --process-id I (0 on the host at "
+                           f"HOST), or run under a scheduler JAX reads (SLURM, Open MPI, Kubernetes, "
+                           f"Cloud TPU)") from None

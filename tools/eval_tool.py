@@ -11,11 +11,13 @@ from dualguard import controllers, mppi, racing
 from dualguard.track import track_names
 from sim import evaluate, randomize, report
 from tools.common import (CommandError, bicycle_with_disturbance, check_brt_grid, check_writable, device_description,
-                          named, parse_threshold, versions)
-from tools.devices import (ask_sample_devices, check_sample_devices, refuse_kernel_split, sample_devices_for,
+                          named, parse_threshold, refuse_options, versions)
+from tools.devices import (ask_sample_devices, check_sample_devices, join_job, refuse_kernel_split, sample_devices_for,
                            size_xla_cpu_pool)
 
 # Library field names as the settings' errors name them, and the options that set them.
+JOB_OPTIONS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id"}
+
 OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
                 "seed": "--seed", "k_c": "--k-c", "time_limit": "--time-limit", "obs_noise": "--obs-noise",
                 "friction_scale": "--friction", "mass_scale": "--mass", "gain_scale": "--gain", "lag_tau": "--lag"}
@@ -69,7 +71,13 @@ class EvalCommand:
     disturbance: tuple[float, float] = (0.1, 0.1)
     """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model (the summary says where the MJX car's measured mismatch exceeds it)."""
     distributed: bool = False
-    """Join a multi-host JAX job first (jax.distributed.initialize, configured by its environment variables); the episodes are then sharded over every host's devices, and only the first process (process index 0) times the planners' calls into the results, writes them and prints the table."""
+    """Join a multi-process JAX job first (jax.distributed.initialize; one process per host, or per GPU), every process started with the same options: the episodes are then sharded over every process's devices, and only process 0 times the planners, writes the results and prints the table. --coordinator, --num-processes and --process-id describe the job; what they leave out comes from $JAX_COORDINATOR_ADDRESS or the scheduler (SLURM, Open MPI, Kubernetes, Cloud TPU). CPU processes exchange results over Gloo."""
+    coordinator: str | None = None
+    """With --distributed: HOST:PORT at which process 0 coordinates the job (default: $JAX_COORDINATOR_ADDRESS, else the scheduler's)."""
+    num_processes: int | None = None
+    """With --distributed: how many processes the job has (default: the scheduler's)."""
+    process_id: int | None = None
+    """With --distributed: this process's index, 0 to --num-processes - 1 (default: the scheduler's); process 0 runs on the coordinator's host and writes the results."""
     force: bool = False
     """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0
@@ -101,9 +109,11 @@ class EvalCommand:
 
         if self.distributed and self.sample_devices > 1:
             raise CommandError("--sample-devices times the planners on one host's devices; not with --distributed")
+        if not self.distributed:
+            refuse_options(self, JOB_OPTIONS, "eval without --distributed", "they describe a multi-process job")
         check_sample_devices(self.sample_devices, (self.samples,), (self.backend,), "--backend")
         if self.distributed:
-            jax.distributed.initialize()
+            join_job(self.coordinator, self.num_processes, self.process_id)
         loop_cpu_devices = ask_sample_devices(self.sample_devices, [(self.samples, self.horizon)],
                                               self._may_split())
         if self.xla_cpu_threads:

@@ -71,7 +71,7 @@ class EvalCommand:
     disturbance: tuple[float, float] = (0.1, 0.1)
     """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model (the summary says where the MJX car's measured mismatch exceeds it)."""
     distributed: bool = False
-    """Join a multi-process JAX job first (jax.distributed.initialize; one process per host, or per GPU), every process started with the same options: the episodes are then sharded over every process's devices, and only process 0 times the planners, writes the results and prints the table. --coordinator, --num-processes and --process-id describe the job; what they leave out comes from $JAX_COORDINATOR_ADDRESS or the scheduler (SLURM, Open MPI, Kubernetes, Cloud TPU). CPU processes exchange results over Gloo."""
+    """Join a multi-process JAX job first (jax.distributed.initialize; one process per host, or per GPU with $JAX_LOCAL_DEVICE_IDS naming its GPU), every process started with the same options: the episodes are then sharded over every process's devices, and only process 0 times the planners, writes the results and prints the table. --coordinator, --num-processes and --process-id describe the job; what they leave out comes from $JAX_COORDINATOR_ADDRESS or the scheduler (SLURM, Open MPI, Kubernetes, Cloud TPU). CPU processes exchange results over Gloo."""
     coordinator: str | None = None
     """With --distributed: HOST:PORT at which process 0 coordinates the job (default: $JAX_COORDINATOR_ADDRESS, else the scheduler's)."""
     num_processes: int | None = None

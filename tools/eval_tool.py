@@ -16,11 +16,12 @@ from tools.devices import (ask_sample_devices, check_sample_devices, join_job, r
                            size_xla_cpu_pool)
 
 # Library field names as the settings' errors name them, and the options that set them.
-JOB_OPTIONS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id"}
-
 OPTION_NAMES = {"episodes": "--episodes", "laps": "--laps", "samples": "--samples", "horizon": "--horizon",
                 "seed": "--seed", "k_c": "--k-c", "time_limit": "--time-limit", "obs_noise": "--obs-noise",
                 "friction_scale": "--friction", "mass_scale": "--mass", "gain_scale": "--gain", "lag_tau": "--lag"}
+
+# The options that describe a multi-process job (--distributed).
+JOB_OPTIONS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id"}
 
 
 @dataclasses.dataclass(frozen=True)

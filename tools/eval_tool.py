@@ -6,6 +6,9 @@ import dataclasses
 import datetime
 import pathlib
 import sys
+from typing import Annotated
+
+import tyro
 
 from dualguard import controllers, mppi, racing
 from dualguard.track import track_names
@@ -73,12 +76,13 @@ class EvalCommand:
     """Bound on the disturbance velocities dx, dy (m/s) of the BRT and the planner's model (the summary says where the MJX car's measured mismatch exceeds it)."""
     distributed: bool = False
     """Join a multi-process JAX job first (jax.distributed.initialize; one process per host, or per GPU with $JAX_LOCAL_DEVICE_IDS naming its GPU), every process started with the same options: the episodes are then sharded over every process's devices, and only process 0 times the planners, writes the results and prints the table. --coordinator, --num-processes and --process-id describe the job; what they leave out comes from $JAX_COORDINATOR_ADDRESS or the scheduler (SLURM, Open MPI, Kubernetes, Cloud TPU). CPU processes exchange results over Gloo."""
-    coordinator: str | None = None
-    """With --distributed: HOST:PORT at which process 0 coordinates the job (default: $JAX_COORDINATOR_ADDRESS, else the scheduler's)."""
-    num_processes: int | None = None
-    """With --distributed: how many processes the job has (default: the scheduler's)."""
-    process_id: int | None = None
-    """With --distributed: this process's index, 0 to --num-processes - 1 (default: the scheduler's); process 0 runs on the coordinator's host and writes the results."""
+    coordinator: Annotated[str | None, tyro.conf.arg(
+        help_behavior_hint="(default: $JAX_COORDINATOR_ADDRESS, else the scheduler's)")] = None
+    """With --distributed: HOST:PORT at which process 0 coordinates the job."""
+    num_processes: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the scheduler's)")] = None
+    """With --distributed: how many processes the job has."""
+    process_id: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the scheduler's)")] = None
+    """With --distributed: this process's index, 0 to --num-processes - 1; process 0 runs on the coordinator's host and writes the results."""
     force: bool = False
     """Write into an --out folder that already holds files: an earlier run's results there are replaced, other files are kept (without it such a folder is refused before the run)."""
     xla_cpu_threads: int = 0

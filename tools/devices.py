@@ -10,7 +10,7 @@ import pathlib
 import re
 from typing import Iterable
 
-from tools.common import CommandError
+from tools.common import CommandError, check_at_least
 
 SAMPLE_STEPS_PER_DEVICE = 25_000
 """``--sample-devices 0`` (auto) leaves each device at least this many of a plan's sample
@@ -208,8 +208,8 @@ def join_job(coordinator: str | None, num_processes: int | None, process_id: int
         host, _, port = coordinator.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise CommandError(f"--coordinator must be HOST:PORT (a port 1-65535), got {coordinator!r}")
-    if num_processes is not None and num_processes < 1:
-        raise CommandError(f"--num-processes must be at least 1, got {num_processes}")
+    if num_processes is not None:
+        check_at_least("--num-processes", (num_processes,))
     if process_id is not None and (process_id < 0 or (num_processes is not None and process_id >= num_processes)):
         bound = f" and below --num-processes {num_processes}" if num_processes is not None else ""
         raise CommandError(f"--process-id must be 0 or more{bound}, got {process_id}")

@@ -130,9 +130,8 @@ class EvalCommand:
         check_output_folder(out, self.force)
         result = evaluate.evaluate(cfg, log=lambda m: print(m, file=sys.stderr), loop_devices=loop,
                                    sample_devices=split)
-        if self.distributed:
-            if jax.process_index() != 0:  # one writer: the others' files would replace its own
-                return 0
+        if result.summary is None:  # a job's process other than 0: one writer, whose files would be replaced
+            return 0
         options = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in dataclasses.asdict(self).items()}
         if self.track not in track_names():  # a track file: replayable from any folder
             options["track"] = str(pathlib.Path(self.track).resolve())

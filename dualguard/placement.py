@@ -1,7 +1,8 @@
 """The planner compiled for one call per control step from Python, and placed on devices.
 
 :func:`jit_plan` is :func:`dualguard.mppi.plan` as the executable a controller calls once
-per control step (a closed loop that jits its own loop calls ``plan`` instead);
+per control step (a closed loop that jits its own loop calls ``plan`` instead;
+:class:`dualguard.controller.Controller` wraps it for a car, the state kept on the device);
 :func:`sample_split` and :func:`replicate` split a plan's ``K`` samples over several
 devices of one platform.
 """
@@ -48,12 +49,18 @@ def jit_plan(config: MPPIConfig, control_to_host: bool = False, sample_devices=N
     """
     if sample_devices is not None:
         sample_devices = tuple(sample_devices)
-        sample_split(sample_devices, config.samples)
-        if config.resolved_backend() != "scan":
-            raise ValueError(f"sample_devices splits the scan rollout; backend {config.backend!r} resolves "
-                             f"to {config.resolved_backend()!r} (a Pallas kernel runs on one device)")
+        check_sample_split(config, sample_devices)
         return _jitted_plan(config, control_to_host, sample_devices)
     return _jitted_plan(config, default_device() if control_to_host else None, None)
+
+
+def check_sample_split(config: MPPIConfig, sample_devices: tuple) -> None:
+    """Raises ValueError unless ``config``'s samples split over ``sample_devices``: distinct
+    devices of one platform that divide ``K``, and the scan backend."""
+    sample_split(sample_devices, config.samples)
+    if config.resolved_backend() != "scan":
+        raise ValueError(f"sample_devices splits the scan rollout; backend {config.backend!r} resolves "
+                         f"to {config.resolved_backend()!r} (a Pallas kernel runs on one device)")
 
 
 @functools.lru_cache(maxsize=32)  # bounded: each entry keeps its compiled executables alive

@@ -3,6 +3,7 @@ calls them, after compilation."""
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Callable, Hashable, Iterable
 
@@ -11,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dualguard import mppi, placement
+from dualguard.controller import Controller
 
 
 def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
@@ -39,22 +41,17 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
 def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats: int,
                    progress: bool = False, sample_devices=None) -> dict[str, dict]:
     """:func:`summarize_ms` per named planner of one call for one car at ``x0 (nx,)`` as a
-    car's controller makes it (:class:`ChainedPlan`): the plan without ``record`` (a
-    controller keeps no sample trajectories), each call from the state the last one
-    returned, from the call until ``u`` is read on the host
-    (``placement.jit_plan(..., control_to_host=True)``), its samples split over
-    ``sample_devices`` when given. Each is compiled first, then all are timed in turn
-    (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
+    car's controller makes it: ``u = Controller(...)(x0)`` (:class:`dualguard.controller.Controller`:
+    each call from the state the last one returned, until ``u`` is read on the host), its
+    samples split over ``sample_devices`` when given. Each is compiled first, then all are
+    timed in turn (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
     from tqdm.auto import tqdm
 
-    args = placement.replicate((jnp.asarray(x0), guard, task), sample_devices)
+    x0 = placement.replicate(jnp.asarray(x0), sample_devices)
     calls = {}
     for name, config in tqdm(configs.items(), desc="compiling the timed planners", disable=not progress,
                              leave=False):
-        config = config.with_(record=False)
-        calls[name] = ChainedPlan(placement.jit_plan(config, control_to_host=True, sample_devices=sample_devices),
-                                  placement.replicate(mppi.init(config, jax.random.PRNGKey(0)), sample_devices), args,
-                                  read_control)
+        calls[name] = functools.partial(Controller(config, guard, task, jax.random.PRNGKey(0), sample_devices), x0)
         calls[name]()
     return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
 

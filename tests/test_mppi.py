@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dualguard import mppi, placement
+from dualguard.controller import Controller, pack_words, unpack_words
 from dualguard.controllers import CONTROLLER_NAMES, controller_config, parse_controllers
 from dualguard.dynamics import KinematicBicycle
 from dualguard.filters import shield_repair
@@ -235,6 +236,41 @@ def test_timed_plan_chains_the_state(problem):
         np.testing.assert_array_equal(u_timed, np.asarray(u))
     np.testing.assert_array_equal(np.asarray(timed.state.nominal), np.asarray(state.nominal))
     np.testing.assert_array_equal(np.asarray(timed.state.key), np.asarray(state.key))
+
+
+@pytest.mark.parametrize("name", ["obs_penalty", "shield_mppi", "dualguard"])
+def test_controller_is_the_chained_plan(problem, name, caplog):
+    """A Controller's call returns the chained ``jit_plan``'s ``u`` as a NumPy array, keeps
+    the same planner state (packed into one buffer), and compiles only once."""
+    base, guard, task, x0 = problem
+    cfg = controller_config(name, base)
+    step = placement.jit_plan(cfg, control_to_host=True)
+    car = Controller(cfg, guard, task, jax.random.PRNGKey(5))
+    state = mppi.init(cfg, jax.random.PRNGKey(5))
+    for i in range(3):
+        state, u, _ = step(state, x0, guard, task)
+        with jax.log_compiles(i > 0), caplog.at_level(logging.WARNING):
+            u_car = car(np.asarray(x0))
+        assert not [r for r in caplog.records if "Compiling" in r.getMessage()], "a chained call compiled again"
+        assert isinstance(u_car, np.ndarray) and u_car.shape == (2,)
+        np.testing.assert_array_equal(u_car, np.asarray(u))
+        x0 = x0 + jnp.asarray([0.02, 0.01, 0.03])
+    np.testing.assert_array_equal(np.asarray(car.state.nominal), np.asarray(state.nominal))
+    np.testing.assert_array_equal(np.asarray(car.state.key), np.asarray(state.key))
+
+
+def test_packed_words_round_trip_and_refuse_what_they_cannot_hold(problem):
+    base, guard, task, _ = problem
+    tree = {"a": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) - 2.5, "b": jnp.asarray([7, 2**32 - 1], jnp.uint32),
+            "c": jnp.asarray(-3, jnp.int32)}
+    words = pack_words(tree)
+    assert words.shape == (9,) and words.dtype == jnp.uint32
+    back = unpack_words(words, jax.eval_shape(lambda: tree))
+    for name in tree:
+        assert back[name].dtype == tree[name].dtype
+        np.testing.assert_array_equal(np.asarray(back[name]), np.asarray(tree[name]))
+    with pytest.raises(ValueError, match=r"\.key is key<fry>; a Controller packs 32-bit leaves only"):
+        Controller(base, guard, task, jax.random.key(0))
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)

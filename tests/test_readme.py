@@ -51,6 +51,22 @@ def test_the_library_example_runs():
     assert scope["info"].costs.shape == (config.samples,)
 
 
+def test_the_controller_example_continues_the_library_example():
+    """README's Controller example, run after the library example as written: its first
+    control is the library example's plan's (the same config, key and starting state)."""
+    import numpy as np
+
+    text = (ROOT / "README.md").read_text()
+    (example,) = re.findall(r"As a library:\n\n```python\n(.*?)\n```", text, re.S)
+    (controller,) = re.findall(r"```python\n(from dualguard.controller import Controller\n.*?)\n```", text, re.S)
+    scope = {}
+    exec(compile(example, "README.md (library example)", "exec"), scope)
+    planned = np.asarray(scope["u"])
+    exec(compile(controller, "README.md (Controller example)", "exec"), scope)
+    assert isinstance(scope["u"], np.ndarray)
+    np.testing.assert_array_equal(scope["u"], planned)
+
+
 def test_the_suite_takes_a_worker_a_core_on_the_cpu_and_none_on_a_gpu(monkeypatch):
     """``-n auto`` (pyproject's addopts) asks tests/conftest.py how many workers to start."""
     from tests.conftest import MAX_WORKERS, pytest_xdist_auto_num_workers

@@ -38,6 +38,7 @@ with contextlib.redirect_stdout(bench_out):
 import jax
 import numpy as np
 from dualguard import controllers, mppi, placement, racing
+from dualguard.controller import Controller
 
 setup = racing.load_setup("oval", racing.BrtSettings(resolution=0.2, headings=16), log=lambda m: None)
 base = setup.base_config.with_(samples=64, horizon=8, record=False)
@@ -51,14 +52,17 @@ for name in ("obs_penalty", "shield_mppi", "dualguard"):
     a = mppi.init(cfg, jax.random.PRNGKey(3))
     b = placement.replicate(a, two)
     args = placement.replicate((x0, setup.guard, setup.task), two)
-    u_diff = cost_diff = 0.0
+    car = Controller(cfg, setup.guard, setup.task, jax.random.PRNGKey(3), sample_devices=two)
+    u_diff = cost_diff = car_diff = 0.0
     for _ in range(3):
         a, u_a, info_a = one_step(a, x0, setup.guard, setup.task)
         b, u_b, info_b = split_step(b, *args)
+        car_diff = max(car_diff, float(np.abs(car(np.asarray(x0)) - np.asarray(u_b)).max()))
         u_diff = max(u_diff, float(np.abs(np.asarray(u_a) - np.asarray(u_b)).max()))
         cost_diff = max(cost_diff, float(np.abs(np.asarray(info_a.costs) - np.asarray(info_b.costs)).max()))
     hlo = split_step.lower(b, *args).compile().as_text()
-    out[name] = {"u_diff": u_diff, "cost_diff": cost_diff,
+    out[name] = {"u_diff": u_diff, "cost_diff": cost_diff, "car_diff": car_diff,
+                 "car_devices": len(car.state.nominal.sharding.device_set),
                  "nominal_diff": float(np.abs(np.asarray(a.nominal) - np.asarray(b.nominal)).max()),
                  "u_devices": len(u_b.sharding.device_set), "u_memory": u_b.sharding.memory_kind,
                  "state_devices": len(b.nominal.sharding.device_set),
@@ -128,7 +132,7 @@ def test_two_devices_plan_as_one(two_devices):
     """Each device rolls out half of the samples (its program holds 32-row arrays of the 64
     samples, and the update is all-reduced), yet the controls, every sample's cost and the
     warm start equal the one-device plan's over three chained calls, to the rounding of
-    the sums over samples."""
+    the sums over samples; a Controller split over the two gives the split plan's controls."""
     out = two_devices
     assert out["devices"] == 2
     for name in ("obs_penalty", "shield_mppi", "dualguard"):
@@ -136,6 +140,7 @@ def test_two_devices_plan_as_one(two_devices):
         assert r["half_rows"] and r["all_reduce"], (name, r)
         assert r["u_diff"] <= 1e-5 and r["nominal_diff"] <= 1e-5 and r["cost_diff"] <= 1e-4, (name, r)
         assert r["u_devices"] == 2 and r["state_devices"] == 2 and r["u_memory"] == "pinned_host", (name, r)
+        assert r["car_diff"] == 0 and r["car_devices"] == 2, (name, r)
     assert out["uneven"] == "63 samples do not split evenly over 2 devices"
 
 

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import tyro
 
 from dualguard import controllers, mppi, placement
+from dualguard.controller import Controller
 from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
 from tools.common import (CommandError, check_at_least, check_backend_option, check_blocks, check_brt_grid, check_some,
                           device_description, dumps, print_table, refuse_options)
@@ -45,8 +46,8 @@ class PlannerBench:
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers, each from the planner state the previous call returned, as a controller calls it."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
-    waits: tuple[Literal["outputs", "u", "host", "pinned"], ...] = ("outputs",)
-    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it). Several give one row each (`wait`)."""
+    waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)
+    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it), 'controller' (`u = dualguard.controller.Controller(...)(x)`: as 'pinned', with the planner state packed into one buffer and no info returned; no CUDA-graph variant). Several give one row each (`wait`)."""
     lookup_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
     """How the scan rollout reads the value grid on a CPU, in the sample filter and the BRT and Shield costs (`MPPIConfig.lookup_kernel`): 'auto' (the compiled kernels of `dualguard.native` where they can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `lookup_kernel` ('native' where a kernel read the grid, else 'xla'; null for a controller that reads no grid in its rollout, or on a Pallas backend)."""
     record: bool = False
@@ -107,7 +108,8 @@ class PlannerBench:
             graph_modes = (False, True) if self.compare_graphs else (False,)
             kinds = self.lookup_kernels if not kernel else ("auto",)
             variants = [(name, block, graphs, wait, kind) for block in blocks for graphs in graph_modes
-                        for wait in self.waits for kind in kinds for name in names]
+                        for wait in self.waits for kind in kinds for name in names
+                        if not (graphs and wait == "controller")]
             steps, calls, chains, resolved, lookup_kernel = {}, {}, {}, {}, {}
             for name, block, graphs, wait, kind in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
@@ -117,11 +119,15 @@ class PlannerBench:
                 resolved[name, block] = cfg.program_samples
                 lookup_kernel[name, kind] = _lookup_kernel_of(cfg, guard)
                 executable = (name, block, graphs, wait == "pinned", kind)
-                if executable not in steps:
-                    steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
-                                                       sample_devices=split)
-                calls[name, block, graphs, wait, kind] = ChainedPlan(
-                    steps[executable], placement.replicate(state, split), placed_args[split], _WAITS[wait])
+                if wait == "controller":
+                    calls[name, block, graphs, wait, kind] = functools.partial(
+                        Controller(cfg, guard, task, jax.random.PRNGKey(0), split), placed_args[split][0])
+                else:
+                    if executable not in steps:
+                        steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
+                                                           sample_devices=split)
+                    calls[name, block, graphs, wait, kind] = ChainedPlan(
+                        steps[executable], placement.replicate(state, split), placed_args[split], _WAITS[wait])
                 if self.inner_steps and (name, block, kind) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
                     chains[name, block, kind] = (lambda chained=chained, state=placement.replicate(state, split):

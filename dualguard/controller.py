@@ -1,0 +1,98 @@
+"""The planner as a car's controller calls it from Python: ``u = controller(x)``, once per
+control step, the planner state kept on the device between calls.
+
+Every buffer a call hands to the device or gets back costs the host time. :func:`jit_plan`
+(``placement``) takes five (the state's two leaves, ``x``, guard, task) and returns eleven
+(the state, ``u`` and the info's leaves); a :class:`Controller`'s call takes four (the state
+packed into one word array, ``x``, guard, task) and returns two (the packed state, ``u`` in
+pinned host memory), with the same ``u`` (docs/benchmarks.md, "Fewer buffers per call").
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dualguard import mppi, placement
+
+
+def pack_words(tree) -> jax.Array:
+    """The leaves of ``tree`` (32-bit dtypes) as one ``(n,)`` uint32 array, in leaf order."""
+    return jnp.concatenate([jax.lax.bitcast_convert_type(jnp.ravel(leaf), jnp.uint32)
+                            for leaf in jax.tree_util.tree_leaves(tree)])
+
+
+def unpack_words(words: jax.Array, like):
+    """The tree :func:`pack_words` packed into ``words (n,)``; ``like`` is a tree of the same
+    structure whose leaves have the shapes and dtypes (``jax.ShapeDtypeStruct`` or arrays)."""
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    out, start = [], 0
+    for leaf in leaves:
+        size = int(np.prod(leaf.shape))
+        out.append(jax.lax.bitcast_convert_type(words[start:start + size], leaf.dtype).reshape(leaf.shape))
+        start += size
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def state_layout(config: mppi.MPPIConfig, key: jax.Array):
+    """The shapes and dtypes of ``mppi.init(config, key)``, checked to pack into words."""
+    layout = jax.eval_shape(functools.partial(mppi.init, config), key)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(layout)[0]:
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key) or jnp.dtype(leaf.dtype).itemsize != 4:
+            raise ValueError(f"the planner state's {jax.tree_util.keystr(path)} is {leaf.dtype}; a Controller packs "
+                             f"32-bit leaves only (pass a raw key, e.g. jax.random.PRNGKey(seed), not a typed one)")
+    return layout
+
+
+class Controller:
+    """:func:`dualguard.mppi.plan` for ``config``, driving one car: ``u = controller(x)``.
+
+    Args:
+        config: the planner (``record`` is ignored: a controller keeps no trajectories).
+        guard, task: the plan's value grid and task, placed once on the devices.
+        key: PRNG key of the first plan (``jax.random.PRNGKey(seed)``).
+        sample_devices: split the ``K`` samples over these devices
+            (:func:`dualguard.placement.sample_split`; scan backend only); ``None``: JAX's
+            default device.
+
+    Each call plans from the state the previous one returned and returns ``u (nu,)`` as a
+    NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state.
+    """
+
+    def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None):
+        config = config.with_(record=False)
+        self.layout = state_layout(config, key)
+        if sample_devices is not None:
+            sample_devices = tuple(sample_devices)
+            placement.check_sample_split(config, sample_devices)
+        self._step = _packed_step(config, placement.default_device(), sample_devices)
+        self._args = placement.replicate((guard, task), sample_devices)
+        self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)
+
+    def __call__(self, x) -> np.ndarray:
+        """Plans at ``x (nx,)`` and returns ``u (nu,)``."""
+        self._words, u = self._step(self._words, x, *self._args)
+        return np.asarray(u)
+
+    @property
+    def state(self) -> mppi.PlannerState:
+        """The planner state the next call plans from."""
+        return unpack_words(self._words, self.layout)
+
+
+@functools.lru_cache(maxsize=32)  # bounded: each entry keeps its compiled executables alive
+def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices):
+    layout = state_layout(config, jax.random.PRNGKey(0))
+    split = None if sample_devices is None else placement.sample_split(sample_devices, config.samples)
+
+    def step(words, x, guard, task):
+        state, u, _ = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
+        return pack_words(state), u
+
+    options = (placement.control_to_host_options(device) if split is None
+               else placement.replicated_options(split.mesh, control_to_host=True))
+    return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"][:2],
+                   compiler_options=placement.PER_CALL_COMPILER_OPTIONS)

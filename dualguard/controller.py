@@ -1,11 +1,12 @@
 """The planner as a car's controller calls it from Python: ``u = controller(x)``, once per
 control step, the planner state kept on the device between calls.
 
-Every buffer a call hands to the device or gets back costs the host time. :func:`jit_plan`
+Every buffer a call hands to the device or gets back costs the host time (about 10 us an
+output on an H200; docs/benchmarks.md, "Fewer buffers per call"). :func:`jit_plan`
 (``placement``) takes five (the state's two leaves, ``x``, guard, task) and returns eleven
 (the state, ``u`` and the info's leaves); a :class:`Controller`'s call takes four (the state
-packed into one word array, ``x``, guard, task) and returns two (the packed state, ``u`` in
-pinned host memory), with the same ``u`` (docs/benchmarks.md, "Fewer buffers per call").
+packed into one word array, ``x``, guard, task) and returns three (the packed state, ``u``
+in pinned host memory, the packed info), with the same arithmetic.
 """
 
 from __future__ import annotations
@@ -20,9 +21,17 @@ from dualguard import mppi, placement
 
 
 def pack_words(tree) -> jax.Array:
-    """The leaves of ``tree`` (32-bit dtypes) as one ``(n,)`` uint32 array, in leaf order."""
-    return jnp.concatenate([jax.lax.bitcast_convert_type(jnp.ravel(leaf), jnp.uint32)
-                            for leaf in jax.tree_util.tree_leaves(tree)])
+    """The leaves of ``tree`` (32-bit or bool dtypes) as one ``(n,)`` uint32 array, in leaf
+    order (a bool as 0 or 1)."""
+    return jnp.concatenate([_to_words(jnp.ravel(jnp.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(tree)])
+
+
+def _to_words(flat: jax.Array) -> jax.Array:
+    return flat.astype(jnp.uint32) if flat.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(flat, jnp.uint32)
+
+
+def _from_words(words: jax.Array, dtype) -> jax.Array:
+    return words != 0 if dtype == jnp.bool_ else jax.lax.bitcast_convert_type(words, dtype)
 
 
 def unpack_words(words: jax.Array, like):
@@ -32,7 +41,7 @@ def unpack_words(words: jax.Array, like):
     out, start = [], 0
     for leaf in leaves:
         size = int(np.prod(leaf.shape))
-        out.append(jax.lax.bitcast_convert_type(words[start:start + size], leaf.dtype).reshape(leaf.shape))
+        out.append(_from_words(words[start:start + size], leaf.dtype).reshape(leaf.shape))
         start += size
     return jax.tree_util.tree_unflatten(treedef, out)
 
@@ -41,7 +50,8 @@ def state_layout(config: mppi.MPPIConfig, key: jax.Array):
     """The shapes and dtypes of ``mppi.init(config, key)``, checked to pack into words."""
     layout = jax.eval_shape(functools.partial(mppi.init, config), key)
     for path, leaf in jax.tree_util.tree_flatten_with_path(layout)[0]:
-        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key) or jnp.dtype(leaf.dtype).itemsize != 4:
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key) or (
+                leaf.dtype != jnp.bool_ and jnp.dtype(leaf.dtype).itemsize != 4):
             raise ValueError(f"the planner state's {jax.tree_util.keystr(path)} is {leaf.dtype}; a Controller packs "
                              f"32-bit leaves only (pass a raw key, e.g. jax.random.PRNGKey(seed), not a typed one)")
     return layout
@@ -59,7 +69,8 @@ class Controller:
             default device.
 
     Each call plans from the state the previous one returned and returns ``u (nu,)`` as a
-    NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state.
+    NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state and
+    :attr:`info` the last call's :class:`dualguard.mppi.PlanInfo`.
     """
 
     def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None):
@@ -71,11 +82,19 @@ class Controller:
         self._step = _packed_step(config, placement.default_device(), sample_devices)
         self._args = placement.replicate((guard, task), sample_devices)
         self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)
+        x_like = jax.ShapeDtypeStruct((config.model.nx,), jnp.float32)
+        self._info_layout = jax.eval_shape(functools.partial(mppi.plan, config), self.layout, x_like, guard, task)[2]
+        self._info_words = None
 
     def __call__(self, x) -> np.ndarray:
         """Plans at ``x (nx,)`` and returns ``u (nu,)``."""
-        self._words, u = self._step(self._words, x, *self._args)
+        self._words, u, self._info_words = self._step(self._words, x, *self._args)
         return np.asarray(u)
+
+    @property
+    def info(self) -> mppi.PlanInfo | None:
+        """The last call's plan info (without sample trajectories); None before the first call."""
+        return None if self._info_words is None else unpack_words(self._info_words, self._info_layout)
 
     @property
     def state(self) -> mppi.PlannerState:
@@ -89,10 +108,10 @@ def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices):
     split = None if sample_devices is None else placement.sample_split(sample_devices, config.samples)
 
     def step(words, x, guard, task):
-        state, u, _ = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
-        return pack_words(state), u
+        state, u, info = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
+        return pack_words(state), u, pack_words(info)
 
     options = (placement.control_to_host_options(device) if split is None
                else placement.replicated_options(split.mesh, control_to_host=True))
-    return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"][:2],
+    return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"],
                    compiler_options=placement.PER_CALL_COMPILER_OPTIONS)

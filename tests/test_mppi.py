@@ -239,32 +239,41 @@ def test_timed_plan_chains_the_state(problem):
 
 
 @pytest.mark.parametrize("name", ["obs_penalty", "shield_mppi", "dualguard"])
-def test_controller_is_the_chained_plan(problem, name, caplog):
-    """A Controller's call returns the chained ``jit_plan``'s ``u`` as a NumPy array, keeps
-    the same planner state (packed into one buffer), and compiles only once."""
+def test_controller_plans_as_jit_plan(problem, name, caplog):
+    """Each Controller call is ``jit_plan``'s call from the car's own state: the same ``u``
+    (as a NumPy array), next state and info, to float32 rounding (bitwise on the CPU; a GPU
+    may fuse the packed executable's sums differently); the state chains, and a chained
+    call compiles nothing."""
     base, guard, task, x0 = problem
     cfg = controller_config(name, base)
     step = placement.jit_plan(cfg, control_to_host=True)
     car = Controller(cfg, guard, task, jax.random.PRNGKey(5))
-    state = mppi.init(cfg, jax.random.PRNGKey(5))
+    assert car.info is None
     for i in range(3):
-        state, u, _ = step(state, x0, guard, task)
+        state, u, info = step(car.state, x0, guard, task)
         with jax.log_compiles(i > 0), caplog.at_level(logging.WARNING):
             u_car = car(np.asarray(x0))
         assert not [r for r in caplog.records if "Compiling" in r.getMessage()], "a chained call compiled again"
         assert isinstance(u_car, np.ndarray) and u_car.shape == (2,)
-        np.testing.assert_array_equal(u_car, np.asarray(u))
+        np.testing.assert_allclose(u_car, np.asarray(u), rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(car.state.key), np.asarray(state.key))
+        np.testing.assert_allclose(np.asarray(car.state.nominal), np.asarray(state.nominal), rtol=0, atol=1e-5)
+        for field in ("costs", "weights", "filter_fraction", "value", "nominal"):
+            np.testing.assert_allclose(np.asarray(getattr(car.info, field)), np.asarray(getattr(info, field)),
+                                       rtol=1e-5, atol=1e-6, err_msg=field)
+        for field in ("output_filtered", "state_ok", "finite_samples"):
+            assert getattr(car.info, field).dtype == getattr(info, field).dtype, field
+            assert getattr(car.info, field) == getattr(info, field), field
         x0 = x0 + jnp.asarray([0.02, 0.01, 0.03])
-    np.testing.assert_array_equal(np.asarray(car.state.nominal), np.asarray(state.nominal))
-    np.testing.assert_array_equal(np.asarray(car.state.key), np.asarray(state.key))
+    assert car.info.output_filtered == (name != "obs_penalty"), "the problem's start lies in the filter band"
 
 
 def test_packed_words_round_trip_and_refuse_what_they_cannot_hold(problem):
     base, guard, task, _ = problem
     tree = {"a": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) - 2.5, "b": jnp.asarray([7, 2**32 - 1], jnp.uint32),
-            "c": jnp.asarray(-3, jnp.int32)}
+            "c": jnp.asarray(-3, jnp.int32), "d": jnp.asarray([True, False])}
     words = pack_words(tree)
-    assert words.shape == (9,) and words.dtype == jnp.uint32
+    assert words.shape == (11,) and words.dtype == jnp.uint32
     back = unpack_words(words, jax.eval_shape(lambda: tree))
     for name in tree:
         assert back[name].dtype == tree[name].dtype

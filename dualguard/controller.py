@@ -106,12 +106,14 @@ class Controller:
 def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices):
     layout = state_layout(config, jax.random.PRNGKey(0))
     split = None if sample_devices is None else placement.sample_split(sample_devices, config.samples)
+    options = (placement.control_to_host_options(device) if split is None
+               else placement.replicated_options(split.mesh, control_to_host=True))
 
     def step(words, x, guard, task):
         state, u, info = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
+        if split is not None:  # gather the info's per-sample leaves first, as jit_plan's outputs are
+            info = jax.lax.with_sharding_constraint(info, options["in_shardings"])
         return pack_words(state), u, pack_words(info)
 
-    options = (placement.control_to_host_options(device) if split is None
-               else placement.replicated_options(split.mesh, control_to_host=True))
     return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"],
                    compiler_options=placement.PER_CALL_COMPILER_OPTIONS)

@@ -6,7 +6,7 @@ output on an H200; docs/benchmarks.md, "Fewer buffers per call"). :func:`jit_pla
 (``placement``) takes five (the state's two leaves, ``x``, guard, task) and returns eleven
 (the state, ``u`` and the info's leaves); a :class:`Controller`'s call takes four (the state
 packed into one word array, ``x``, guard, task) and returns three (the packed state, ``u``
-in pinned host memory, the packed info), with the same arithmetic.
+in pinned host memory, the packed info): the same plan, to float32 rounding.
 """
 
 from __future__ import annotations
@@ -48,12 +48,18 @@ def unpack_words(words: jax.Array, like):
 
 def state_layout(config: mppi.MPPIConfig, key: jax.Array):
     """The shapes and dtypes of ``mppi.init(config, key)``, checked to pack into words."""
-    layout = jax.eval_shape(functools.partial(mppi.init, config), key)
+    return check_packable(jax.eval_shape(functools.partial(mppi.init, config), key), "the planner state",
+                          " (pass a raw key, e.g. jax.random.PRNGKey(seed), not a typed one)")
+
+
+def check_packable(layout, what: str, hint: str = ""):
+    """``layout`` (shapes and dtypes), after checking that :func:`pack_words` can hold
+    every leaf (32-bit or bool); ValueError naming the leaf otherwise."""
     for path, leaf in jax.tree_util.tree_flatten_with_path(layout)[0]:
         if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key) or (
                 leaf.dtype != jnp.bool_ and jnp.dtype(leaf.dtype).itemsize != 4):
-            raise ValueError(f"the planner state's {jax.tree_util.keystr(path)} is {leaf.dtype}; a Controller packs "
-                             f"32-bit leaves only (pass a raw key, e.g. jax.random.PRNGKey(seed), not a typed one)")
+            raise ValueError(f"{what}'s {jax.tree_util.keystr(path)} is {leaf.dtype}; a Controller packs "
+                             f"32-bit and bool leaves only{hint}")
     return layout
 
 
@@ -83,7 +89,8 @@ class Controller:
         self._args = placement.replicate((guard, task), sample_devices)
         self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)
         x_like = jax.ShapeDtypeStruct((config.model.nx,), jnp.float32)
-        self._info_layout = jax.eval_shape(functools.partial(mppi.plan, config), self.layout, x_like, guard, task)[2]
+        self._info_layout = check_packable(
+            jax.eval_shape(functools.partial(mppi.plan, config), self.layout, x_like, guard, task)[2], "the plan info")
         self._info_words = None
 
     def __call__(self, x) -> np.ndarray:

@@ -278,7 +278,8 @@ def test_packed_words_round_trip_and_refuse_what_they_cannot_hold(problem):
     for name in tree:
         assert back[name].dtype == tree[name].dtype
         np.testing.assert_array_equal(np.asarray(back[name]), np.asarray(tree[name]))
-    with pytest.raises(ValueError, match=r"\.key is key<fry>; a Controller packs 32-bit leaves only"):
+    refusal = r"the planner state's \.key is key<fry>; a Controller packs 32-bit and bool leaves only \(pass a raw key"
+    with pytest.raises(ValueError, match=refusal):
         Controller(base, guard, task, jax.random.key(0))
 
 

@@ -46,15 +46,17 @@ def unpack_words(words: jax.Array, like):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def state_layout(config: mppi.MPPIConfig, key: jax.Array):
-    """The shapes and dtypes of ``mppi.init(config, key)``, checked to pack into words."""
+def state_layout(config: mppi.MPPIConfig, key):
+    """The shapes and dtypes of ``mppi.init(config, key)`` (``key`` an array or its shape
+    and dtype), checked to pack into words."""
     return check_packable(jax.eval_shape(functools.partial(mppi.init, config), key), "the planner state",
                           " (pass a raw key, e.g. jax.random.PRNGKey(seed), not a typed one)")
 
 
 def check_packable(layout, what: str, hint: str = ""):
-    """``layout`` (shapes and dtypes), after checking that :func:`pack_words` can hold
-    every leaf (32-bit or bool); ValueError naming the leaf otherwise."""
+    """``layout`` (a tree of arrays, tracers or shapes and dtypes), after checking that
+    :func:`pack_words` can hold every leaf (32-bit or bool); ValueError naming the leaf
+    otherwise."""
     for path, leaf in jax.tree_util.tree_flatten_with_path(layout)[0]:
         if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key) or (
                 leaf.dtype != jnp.bool_ and jnp.dtype(leaf.dtype).itemsize != 4):
@@ -76,21 +78,21 @@ class Controller:
 
     Each call plans from the state the previous one returned and returns ``u (nu,)`` as a
     NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state and
-    :attr:`info` the last call's :class:`dualguard.mppi.PlanInfo`.
+    :attr:`info` the last call's :class:`dualguard.mppi.PlanInfo`. A key or state that
+    cannot be packed (a typed key) is refused here, an info that cannot (64-bit leaves,
+    with ``jax_enable_x64``) when the first call compiles, each a ValueError naming the leaf.
     """
 
     def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None):
         config = config.with_(record=False)
-        self.layout = state_layout(config, key)
         if sample_devices is not None:
             sample_devices = tuple(sample_devices)
             placement.check_sample_split(config, sample_devices)
-        self._step = _packed_step(config, placement.default_device(), sample_devices)
+        key_like = jax.ShapeDtypeStruct(jnp.shape(key), jnp.asarray(key).dtype)
+        self._step, self.layout = _packed_step(config, placement.default_device(), sample_devices, key_like)
+        self._config = config
         self._args = placement.replicate((guard, task), sample_devices)
         self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)
-        x_like = jax.ShapeDtypeStruct((config.model.nx,), jnp.float32)
-        self._info_layout = check_packable(
-            jax.eval_shape(functools.partial(mppi.plan, config), self.layout, x_like, guard, task)[2], "the plan info")
         self._info_words = None
 
     def __call__(self, x) -> np.ndarray:
@@ -103,6 +105,11 @@ class Controller:
         """The last call's plan info (without sample trajectories); None before the first call."""
         return None if self._info_words is None else unpack_words(self._info_words, self._info_layout)
 
+    @functools.cached_property
+    def _info_layout(self):
+        x_like = jax.ShapeDtypeStruct((self._config.model.nx,), jnp.float32)
+        return jax.eval_shape(functools.partial(mppi.plan, self._config), self.layout, x_like, *self._args)[2]
+
     @property
     def state(self) -> mppi.PlannerState:
         """The planner state the next call plans from."""
@@ -110,8 +117,9 @@ class Controller:
 
 
 @functools.lru_cache(maxsize=32)  # bounded: each entry keeps its compiled executables alive
-def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices):
-    layout = state_layout(config, jax.random.PRNGKey(0))
+def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices, key_like: jax.ShapeDtypeStruct):
+    """The jitted ``(words, x, guard, task) -> (words, u, info words)`` and the state's layout."""
+    layout = state_layout(config, key_like)
     split = None if sample_devices is None else placement.sample_split(sample_devices, config.samples)
     options = (placement.control_to_host_options(device) if split is None
                else placement.replicated_options(split.mesh, control_to_host=True))
@@ -120,7 +128,7 @@ def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices):
         state, u, info = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
         if split is not None:  # gather the info's per-sample leaves first, as jit_plan's outputs are
             info = jax.lax.with_sharding_constraint(info, options["in_shardings"])
-        return pack_words(state), u, pack_words(info)
+        return pack_words(state), u, pack_words(check_packable(info, "the plan info"))
 
     return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"],
-                   compiler_options=placement.PER_CALL_COMPILER_OPTIONS)
+                   compiler_options=placement.PER_CALL_COMPILER_OPTIONS), layout

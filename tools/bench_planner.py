@@ -47,7 +47,7 @@ class PlannerBench:
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)
-    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it), 'controller' (`u = dualguard.controller.Controller(...)(x)`: as 'pinned', with the planner state packed into one buffer and no info returned; no CUDA-graph variant). Several give one row each (`wait`)."""
+    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it), 'controller' (`u = dualguard.controller.Controller(...)(x)`: as 'pinned', with the planner state and the plan info each packed into one buffer; no CUDA-graph variant). Several give one row each (`wait`)."""
     lookup_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
     """How the scan rollout reads the value grid on a CPU, in the sample filter and the BRT and Shield costs (`MPPIConfig.lookup_kernel`): 'auto' (the compiled kernels of `dualguard.native` where they can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `lookup_kernel` ('native' where a kernel read the grid, else 'xla'; null for a controller that reads no grid in its rollout, or on a Pallas backend)."""
     record: bool = False
@@ -118,11 +118,11 @@ class PlannerBench:
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 resolved[name, block] = cfg.program_samples
                 lookup_kernel[name, kind] = _lookup_kernel_of(cfg, guard)
-                executable = (name, block, graphs, wait == "pinned", kind)
                 if wait == "controller":
                     calls[name, block, graphs, wait, kind] = functools.partial(
                         Controller(cfg, guard, task, jax.random.PRNGKey(0), split), placed_args[split][0])
                 else:
+                    executable = (name, block, graphs, wait == "pinned", kind)
                     if executable not in steps:
                         steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                            sample_devices=split)

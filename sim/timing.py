@@ -15,19 +15,36 @@ from dualguard import mppi, placement
 from dualguard.controller import Controller
 
 
+# Timed calls of one variant in a row (after one untimed call) in time_interleaved's turns,
+# unless told otherwise. A car's controller calls one executable step after step; on an
+# H100 a call right after another executable's call cost 0.1-0.14 ms more, even a jitted
+# no-op's (docs/benchmarks.md, "Switching executables at every call").
+BURST = 10
+
+
 def time_interleaved(fns: dict[Hashable, Callable[[], object]], repeats: int,
-                     warmup: int = 2) -> dict[Hashable, list[float]]:
-    """Wall-clock seconds of each ``fn()`` (which must block), timed in turn round after
-    round, so a drift in the machine's speed reaches every variant alike."""
+                     warmup: int = 2, burst: int = 1) -> dict[Hashable, list[float]]:
+    """Wall-clock seconds of ``repeats`` calls of each ``fn()`` (which must block), timed in
+    turn round after round, so a drift in the machine's speed reaches every variant alike.
+
+    With ``burst > 1`` each turn makes one untimed call of a variant, then times ``burst``
+    calls of it in a row (the last turn fewer, to reach ``repeats``); with ``burst=1`` (no
+    untimed call) every timed call follows another variant's.
+    """
+    if burst < 1:
+        raise ValueError(f"burst must be at least 1, got {burst}")
     for fn in fns.values():
         for _ in range(warmup):
             fn()
     out = {name: [] for name in fns}
-    for _ in range(repeats):
+    for start in range(0, repeats, burst):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t0)
+            if burst > 1:
+                fn()
+            for _ in range(min(burst, repeats - start)):
+                t0 = time.perf_counter()
+                fn()
+                out[name].append(time.perf_counter() - t0)
     return out
 
 
@@ -39,12 +56,13 @@ def summarize_ms(seconds: Iterable[float]) -> dict:
 
 
 def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats: int,
-                   progress: bool = False, sample_devices=None) -> dict[str, dict]:
+                   progress: bool = False, sample_devices=None, burst: int = BURST) -> dict[str, dict]:
     """:func:`summarize_ms` per named planner of one call for one car at ``x0 (nx,)`` as a
     car's controller makes it: ``u = Controller(...)(x0)`` (:class:`dualguard.controller.Controller`:
     each call from the state the last one returned, until ``u`` is read on the host), its
     samples split over ``sample_devices`` when given. Each is compiled first, then all are
-    timed in turn (:func:`time_interleaved`), so their ratios hold on a drifting machine."""
+    timed in turn, ``burst`` calls in a row (:func:`time_interleaved`), so their ratios
+    hold on a drifting machine."""
     from tqdm.auto import tqdm
 
     x0 = placement.replicate(jnp.asarray(x0), sample_devices)
@@ -53,7 +71,7 @@ def plan_latencies(configs: dict[str, mppi.MPPIConfig], guard, task, x0, repeats
                              leave=False):
         calls[name] = functools.partial(Controller(config, guard, task, jax.random.PRNGKey(0), sample_devices), x0)
         calls[name]()
-    return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats).items()}
+    return {name: summarize_ms(seconds) for name, seconds in time_interleaved(calls, repeats, burst=burst).items()}
 
 
 def read_control(out) -> np.ndarray:

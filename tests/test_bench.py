@@ -38,6 +38,7 @@ def test_bench_planner_json(cache, capsys):
         assert r["xla_cpu_threads"] == r["cpu_cores"]
         # device_ms is the median of chain_repeats chains of inner_steps plans, per plan.
         assert r["inner_steps"] == 2 and r["chain_repeats"] == 3 and r["repeats"] == 3
+        assert r["burst"] == 10
 
 
 def test_bench_planner_compares_blocks_on_the_kernel(cache, capsys):
@@ -57,6 +58,7 @@ def test_bench_planner_compares_blocks_on_the_kernel(cache, capsys):
 
 @pytest.mark.parametrize("args, message", [
     (["--repeats", "0"], "--repeats must be at least 1, got 0"),
+    (["--burst", "0"], "--burst must be at least 1, got 0"),
     (["--inner-steps", "-1"], "--inner-steps must be at least 0, got -1"),
     (["--samples", "16", "0"], "--samples must be at least 1, got 0"),
     (["--horizons", "0"], "--horizons must be at least 1, got 0"),
@@ -350,3 +352,17 @@ def test_variants_are_timed_in_turn():
     assert calls == ["a", "b"] + ["a", "b"] * 3
     assert {k: len(v) for k, v in seconds.items()} == {"a": 3, "b": 3}
     assert all(t >= 0 for v in seconds.values() for t in v)
+
+
+def test_bursts_time_calls_of_one_variant_in_a_row():
+    """With burst > 1 each turn makes one untimed call of a variant, then times a burst of it:
+    five timed calls in bursts of two are three turns per variant, the last one shorter."""
+    from sim.timing import time_interleaved
+
+    calls = []
+    seconds = time_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=5,
+                               warmup=0, burst=2)
+    assert calls == ["a"] * 3 + ["b"] * 3 + ["a"] * 3 + ["b"] * 3 + ["a"] * 2 + ["b"] * 2
+    assert {k: len(v) for k, v in seconds.items()} == {"a": 5, "b": 5}
+    with pytest.raises(ValueError, match="burst must be at least 1, got 0"):
+        time_interleaved({"a": lambda: None}, repeats=1, burst=0)

@@ -13,7 +13,7 @@ import tyro
 
 from dualguard import controllers, mppi, placement
 from dualguard.controller import Controller
-from sim.timing import ChainedPlan, read_control, summarize_ms, time_interleaved
+from sim.timing import BURST, ChainedPlan, read_control, summarize_ms, time_interleaved
 from tools.common import (CommandError, check_at_least, check_backend_option, check_blocks, check_brt_grid, check_some,
                           device_description, dumps, print_table, refuse_options)
 from tools.devices import ask_sample_devices, check_sample_devices, pin_cores, sample_devices_for, size_xla_cpu_pool
@@ -43,7 +43,9 @@ class PlannerBench:
     blocks: Annotated[tuple[int, ...], tyro.conf.arg(help_behavior_hint="(default: the planner's own)")] = ()
     """Samples per Pallas program to compare on the pallas backends (the planner's own is 16 for DualGuard, whose sample filter reads the value grid every step, 32 for the others); the scan backend has no programs (its rows say block null)."""
     repeats: int = 50
-    """Timed calls per configuration (after two warm-up calls), interleaved across controllers, each from the planner state the previous call returned, as a controller calls it."""
+    """Timed calls per configuration (after two warm-up calls), interleaved across controllers (see --burst), each from the planner state the previous call returned, as a controller calls it."""
+    burst: int = BURST
+    """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and on an H100 a call right after another executable's cost 0.1-0.14 ms more, even a no-op's (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)
@@ -69,6 +71,7 @@ class PlannerBench:
         check_at_least("--samples", self.samples)
         check_at_least("--horizons", self.horizons)
         check_at_least("--repeats", (self.repeats,))
+        check_at_least("--burst", (self.burst,))
         check_at_least("--inner-steps", (self.inner_steps,), 0)
         check_some("--waits", self.waits)
         if self.task == "nav":
@@ -133,13 +136,13 @@ class PlannerBench:
                     chains[name, block, kind] = (lambda chained=chained, state=placement.replicate(state, split):
                                                  jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
-            per_call = time_interleaved(calls, self.repeats)
-            per_chain = time_interleaved(chains, chain_repeats)
+            per_call = time_interleaved(calls, self.repeats, burst=self.burst)
+            per_chain = time_interleaved(chains, chain_repeats, burst=self.burst)
             for name, block, graphs, wait, kind in variants:
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
                        "block": resolved[name, block] if kernel else None,
                        "lookup_kernel": lookup_kernel[name, kind], "cuda_graphs": graphs, "wait": wait,
-                       "record": self.record, "cpu_cores": dev["cpu_count"],
+                       "burst": self.burst, "record": self.record, "cpu_cores": dev["cpu_count"],
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
                        "sample_devices": len(split) if split else 1, "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, "filter_threshold": base.filter_threshold,

@@ -45,7 +45,7 @@ class PlannerBench:
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers (see --burst), each from the planner state the previous call returned, as a controller calls it."""
     burst: int = BURST
-    """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and on an H100 a call right after another executable's cost 0.1-0.14 ms more, even a no-op's (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
+    """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and on an H100 a call right after another executable's cost 0.1-0.17 ms more, even a no-op's (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)

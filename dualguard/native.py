@@ -232,13 +232,17 @@ def sample_filter(model, guard, threshold: float, x, u) -> tuple[tuple, jax.Arra
     Raises:
         NativeBuildError: the kernel cannot be built (:func:`load`).
     """
+    speed, steer, filtered = _call(FILTER_TARGET, _filter_attributes(model, guard, threshold), guard, (*x, *u))
+    return (speed, steer), filtered
+
+
+def _filter_attributes(model, guard, threshold: float) -> tuple:
+    """The sample filter's FFI attributes: the grid's, the threshold and the model's bounds."""
     (steer_lo, steer_hi), (v_lo, v_hi), f32 = model.steer_range, model.speed_range, np.float32
-    attributes = _grid_attributes(guard) + (
+    return _grid_attributes(guard) + (
         ("threshold", f32(threshold)), ("v_lo", f32(v_lo)), ("v_hi", f32(v_hi)), ("steer_lo", f32(steer_lo)),
         ("steer_hi", f32(steer_hi)), ("tan_lo", f32(math.tan(steer_lo))), ("tan_hi", f32(math.tan(steer_hi))),
         ("wheelbase", f32(model.wheelbase)))
-    speed, steer, filtered = _call(FILTER_TARGET, attributes, guard, (*x, *u))
-    return (speed, steer), filtered
 
 
 @functools.lru_cache(maxsize=64)

@@ -99,6 +99,25 @@ def test_value_kernel_reads_as_the_xla_lookup():
     assert np.ptp(ref[~outside]) > 0.5  # a varied field, not a constant
 
 
+@pytest.mark.parametrize("target, what", [(native.VALUE_TARGET, "value lookup"),
+                                          (native.FILTER_TARGET, "sample filter")])
+def test_kernels_refuse_a_table_off_their_grid_and_inputs_of_other_sizes(target, what):
+    """The kernels' own checks, past the Python wrappers that never break them: a table
+    one corner short of its grid, and a state array of another size than the first."""
+    guard = _guard()
+    attributes = (native._grid_attributes(guard) if target == native.VALUE_TARGET
+                  else native._filter_attributes(MODEL, guard, THRESHOLD))
+    native.load()
+    kernel = native._kernel(target, attributes)
+    parts = [jnp.zeros(6, jnp.float32)] * (3 if target == native.VALUE_TARGET else 5)
+    table = guard.field.table
+    assert kernel(table, *parts)[0].shape == (6,)  # the well-formed call runs
+    with pytest.raises(jax.errors.JaxRuntimeError, match=f"{what}: the value table does not match its grid"):
+        jax.block_until_ready(kernel(table[:-4], *parts))
+    with pytest.raises(jax.errors.JaxRuntimeError, match=f"{what}: its input arrays differ in size"):
+        jax.block_until_ready(kernel(table, *parts[:-1], jnp.zeros(5, jnp.float32)))
+
+
 def test_vmapped_value_kernel_runs_all_lanes_and_a_table_per_lane():
     guards = [_guard(seed) for seed in range(3)]
     (x, y, th), _ = _samples(600)

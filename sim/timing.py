@@ -16,9 +16,10 @@ from dualguard.controller import Controller
 
 
 # The default burst of `bench planner` and plan_latencies: timed calls of one variant in a
-# row (after one untimed call) in each of time_interleaved's turns. A car's controller calls one executable step after step; on an
-# H100 a call right after another executable's call cost 0.1-0.17 ms more, even a jitted
-# no-op's (docs/benchmarks.md, "Switching executables at every call").
+# row (after one untimed call) in each of time_interleaved's turns. A car's controller
+# calls one executable step after step; on an H100 a call right after another
+# executable's call cost 0.1-0.17 ms more, even a jitted no-op's (docs/benchmarks.md,
+# "Switching executables at every call").
 BURST = 10
 
 

@@ -17,9 +17,9 @@ from dualguard.controller import Controller
 
 # The default burst of `bench planner` and plan_latencies: timed calls of one variant in a
 # row (after one untimed call) in each of time_interleaved's turns. A car's controller
-# calls one executable step after step; on an H100 a call right after another
-# executable's call cost 0.1-0.17 ms more, even a jitted no-op's (docs/benchmarks.md,
-# "Switching executables at every call").
+# calls one executable step after step; a call right after another executable's call
+# cost 0.1-0.17 ms more on one H100 host, even a jitted no-op's, and 0.01-0.03 ms on
+# another (docs/benchmarks.md, "Switching executables at every call", "Bursts on a GPU").
 BURST = 10
 
 

@@ -23,8 +23,8 @@ from tools.devices import ask_sample_devices, check_sample_devices, pin_cores, s
 class PlannerBench:
     """Planner latency per control step, measured after compilation, for every controller,
     K, H, backend and block. The controllers (and blocks) of one K, H and backend are timed
-    in turn, call by call, so their ratios hold on a machine whose speed drifts. Prints one
-    JSON object per line with --json."""
+    in turn, a burst of calls at a time (--burst), so their ratios hold on a machine whose
+    speed drifts. Prints one JSON object per line with --json."""
 
     json: bool = False
     """Print one JSON object per line (else a table)."""
@@ -45,7 +45,7 @@ class PlannerBench:
     repeats: int = 50
     """Timed calls per configuration (after two warm-up calls), interleaved across controllers (see --burst), each from the planner state the previous call returned, as a controller calls it."""
     burst: int = BURST
-    """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and on an H100 a call right after another executable's cost 0.1-0.17 ms more, even a no-op's (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
+    """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and a call right after another executable's cost 0.1-0.17 ms more on one H100 host, even a no-op's, 0.01-0.03 ms on another (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
     waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)

@@ -75,6 +75,11 @@ class Controller:
         sample_devices: split the ``K`` samples over these devices
             (:func:`dualguard.placement.sample_split`; scan backend only); ``None``: JAX's
             default device.
+        poll: wait for ``u`` by polling whether it is ready (one host core spins for the
+            plan's duration) instead of blocking on it; ``None``: poll where no device of
+            the plan is a CPU (on a CPU the spin would take a core from XLA's threads).
+            On an H100 polling took 0.004-0.012 ms off a call (docs/benchmarks.md, "An
+            H100 host under the per-call target, and polling for the control").
 
     Each call plans from the state the previous one returned and returns ``u (nu,)`` as a
     NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state and
@@ -83,11 +88,14 @@ class Controller:
     with ``jax_enable_x64``) when the first call compiles, each a ValueError naming the leaf.
     """
 
-    def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None):
+    def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None,
+                 poll: bool | None = None):
         config = config.with_(record=False)
         if sample_devices is not None:
             sample_devices = tuple(sample_devices)
             placement.check_sample_split(config, sample_devices)
+        devices = sample_devices or (placement.default_device(),)
+        self.poll = all(d.platform != "cpu" for d in devices) if poll is None else bool(poll)
         key_like = jax.ShapeDtypeStruct(jnp.shape(key), jnp.asarray(key).dtype)
         self._step, self.layout = _packed_step(config, placement.default_device(), sample_devices, key_like)
         self._config = config
@@ -98,6 +106,9 @@ class Controller:
     def __call__(self, x) -> np.ndarray:
         """Plans at ``x (nx,)`` and returns ``u (nu,)``."""
         self._words, u, self._info_words = self._step(self._words, x, *self._args)
+        if self.poll:
+            while not u.is_ready():
+                pass
         return np.asarray(u)
 
     @property

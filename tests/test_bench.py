@@ -26,13 +26,14 @@ def test_bench_planner_json(cache, capsys):
     assert main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                  "--controllers", "obs_penalty,dualguard", "--samples", "8", "16", "--horizons", "4",
                  "--repeats", "3", "--inner-steps", "2", "--compare-graphs", "--waits", "outputs", "host", "pinned",
-                 "controller"]) == 0
+                 "controller", "controller_blocking"]) == 0
     rows = _rows(capsys)
     # A Controller's call has no CUDA-graph variant.
+    waits = ("host", "outputs", "pinned", "controller", "controller_blocking")
     assert sorted((r["controller"], r["samples"], r["horizon"], r["backend"], r["cuda_graphs"], r["wait"])
                   for r in rows) == sorted(
         (c, k, 4, "scan", g, w) for c in ("obs_penalty", "dualguard") for k in (8, 16) for g in (False, True)
-        for w in ("host", "outputs", "pinned", "controller") if not (g and w == "controller"))
+        for w in waits if not (g and w.startswith("controller")))
     for r in rows:
         assert r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"] and r["device_ms"] > 0
         assert r["xla_cpu_threads"] == r["cpu_cores"]

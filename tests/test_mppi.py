@@ -268,6 +268,22 @@ def test_controller_plans_as_jit_plan(problem, name, caplog):
     assert car.info.output_filtered == (name != "obs_penalty"), "the problem's start lies in the filter band"
 
 
+def test_a_polling_controller_plans_as_a_blocking_one(problem):
+    """``poll=True`` waits for ``u`` by polling its readiness: bitwise the controls and
+    states of the blocking wait over chained calls. The default polls on a GPU and blocks
+    on the CPU (a spin would take a core from XLA's threads)."""
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base)
+    cars = {poll: Controller(cfg, guard, task, jax.random.PRNGKey(3), poll=poll) for poll in (False, True)}
+    default = Controller(cfg, guard, task, jax.random.PRNGKey(3)).poll
+    assert default is (jax.default_backend() != "cpu") and cars[True].poll is True
+    for _ in range(3):
+        u = {poll: car(x0) for poll, car in cars.items()}
+        np.testing.assert_array_equal(u[True], u[False])
+        np.testing.assert_array_equal(np.asarray(cars[True].state.nominal), np.asarray(cars[False].state.nominal))
+        x0 = x0 + jnp.asarray([0.02, 0.01, 0.03])
+
+
 def test_packed_words_round_trip_and_refuse_what_they_cannot_hold(problem):
     base, guard, task, _ = problem
     tree = {"a": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) - 2.5, "b": jnp.asarray([7, 2**32 - 1], jnp.uint32),

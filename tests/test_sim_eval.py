@@ -43,16 +43,18 @@ def scripted(oval_env):
     xy = jnp.asarray(track.centerline, jnp.float32)
     s_nodes = jnp.asarray(track.s[:-1], jnp.float32)
 
-    def drive(straight):
-        state = env_lib.reset(env, jax.random.PRNGKey(0))
+    def step(state, straight):
+        nxt = env_lib.step(env, state, _pure_pursuit(env, xy, s_nodes, state, straight))
+        return nxt, (env_lib.true_state(env, nxt), plant_lib.footprint(env.plant, nxt.plant), ~state.done)
 
-        def body(state, _):
-            nxt = env_lib.step(env, state, _pure_pursuit(env, xy, s_nodes, state, straight))
-            return nxt, (env_lib.true_state(env, nxt), plant_lib.footprint(env.plant, nxt.plant), ~state.done)
+    def drives(straight):
+        # The scan outside the vmapped step, as the closed loop has it: a vmapped scan
+        # traces its MJX body again until its carry's batching settles.
+        state = jax.vmap(lambda _: env_lib.reset(env, jax.random.PRNGKey(0)))(straight)
+        final, records = jax.lax.scan(lambda s, _: jax.vmap(step)(s, straight), state, None, length=env.max_steps)
+        return final, jax.tree_util.tree_map(lambda r: jnp.swapaxes(r, 0, 1), records)
 
-        return jax.lax.scan(body, state, None, length=env.max_steps)
-
-    final, (states, corners, active) = jax.jit(jax.vmap(drive))(jnp.array([0.0, 1.0], jnp.float32))
+    final, (states, corners, active) = jax.jit(drives)(jnp.array([0.0, 1.0], jnp.float32))
     return track, env, jax.tree_util.tree_map(np.asarray, (final, states, corners, active))
 
 
@@ -118,25 +120,6 @@ def oval_setup():
     return racing.load_setup("oval", racing.BrtSettings(resolution=0.1, headings=32), log=lambda m: None)
 
 
-def test_closed_loop_compiles_once_per_config(oval_env, oval_setup, caplog):
-    from dualguard import controllers
-
-    track, env = oval_env
-    setup = oval_setup
-    cfg = controllers.controller_config("dualguard", setup.base_config.with_(samples=16, horizon=8, record=False))
-    sizes = [closed_loop.run_placed._cache_size()]
-    for seed in (0, 1):
-        with jax.log_compiles(seed > 0), caplog.at_level(logging.WARNING):
-            final, records = closed_loop.run(cfg, env, setup.guard, setup.task,
-                                             jax.random.split(jax.random.PRNGKey(seed), 2), 30)
-        sizes.append(closed_loop.run_placed._cache_size())
-    # the first run compiles the loop (unless a test before it in this process did), the second reuses it
-    assert sizes[1] >= 1 and sizes[1] - sizes[0] <= 1 and sizes[2] == sizes[1]
-    assert not [r for r in caplog.records if "Compiling" in r.getMessage() and "run_placed" in r.getMessage()]
-    assert records.state.shape == (2, 30, 4) and records.mismatch.shape == (2, 30, 3)
-    assert np.all(np.isfinite(np.asarray(records.state)))
-
-
 def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_setup):
     """The closed loop of BATCH_CARS_FOR_WARPS DualGuard cars on one device traces its
     rollout kernel at 32 samples per program (``MPPIConfig.for_batch``), not a single
@@ -154,13 +137,12 @@ def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_
     assert cfg.program_samples == 16 and pallas_grids(traced.jaxpr.jaxpr) == [(cars, 2)]
 
 
-@pytest.mark.slow
-def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it(oval_setup):
-    """The headline, on the real plant: the car starts turned 0.6 rad towards the wall and
-    the task rewards speed alone (no centre-line term), so MPPI without a safety term
-    drives straight off the oval; DualGuard, the same planner with both filters, stays
-    on it for the whole 4 s, with the BRT's V above 0 at every step. One compiled loop
-    runs both (traced switches), from the same key."""
+@pytest.fixture(scope="module")
+def towards_wall(oval_setup):
+    """``(config, env, task, switches)`` of the headline's closed loop: the car starts
+    turned 0.6 rad towards the wall and the task rewards speed alone (no centre-line
+    term); one compiled loop runs MPPI without a safety term and DualGuard (traced
+    switches)."""
     import dataclasses
 
     from dualguard import controllers, mppi
@@ -168,19 +150,45 @@ def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves
     setup = oval_setup
     env = env_lib.make_env(setup.track, env_lib.EnvConfig(laps=1, time_limit=4.0))
     x, y, heading = env.start_pose
-    towards_wall = dataclasses.replace(env, start_pose=(x, y, heading + 0.6))
+    env = dataclasses.replace(env, start_pose=(x, y, heading + 0.6))
     speed_only = dataclasses.replace(setup.task, k_c=0.0)
     base = setup.base_config.with_(samples=32, horizon=20, record=False)
     switches = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), mppi.Switches.of(base.with_(name="plain")),
                                       mppi.Switches.of(controllers.controller_config("dualguard", base)))
+    return base.with_(filter_samples=True), env, speed_only, switches
+
+
+@pytest.mark.slow
+def test_dualguard_keeps_the_mjx_car_on_the_track_where_the_plain_planner_leaves_it(oval_setup, towards_wall):
+    """The headline, on the real plant (``towards_wall``): MPPI without a safety term
+    drives straight off the oval; DualGuard, the same planner with both filters, stays
+    on it for the whole 4 s, with the BRT's V above 0 at every step. Both run from the
+    same key."""
+    cfg, env, task, switches = towards_wall
     keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 1), (2, 1))
-    final, records = closed_loop.run(base.with_(filter_samples=True), towards_wall, setup.guard, speed_only, keys,
-                                     None, switches)
+    final, records = closed_loop.run(cfg, env, oval_setup.guard, task, keys, None, switches)
     assert env_lib.reason_names(final.reason) == ["off_track", "time_limit"]
     assert float(final.event_time[0]) < 2.0 and float(final.clearance[0]) < 0 < float(final.clearance[1])
     values = np.where(records.active, records.value, np.inf)
     assert values[1].min() > 0 and values[0].min() < 0
     assert float(final.laps.distance[1]) > 3.0  # it drove on (at 0.7 m/s at least), not merely slowly
+
+
+def test_closed_loop_compiles_once_per_config(oval_setup, towards_wall, caplog):
+    """Two runs of one config from other keys compile the loop once: the headline's loop
+    (above in this file, so in one process the first run reuses it too)."""
+    cfg, env, task, switches = towards_wall
+    sizes = [closed_loop.run_placed._cache_size()]
+    for seed in (0, 1):
+        with jax.log_compiles(seed > 0), caplog.at_level(logging.WARNING):
+            final, records = closed_loop.run(cfg, env, oval_setup.guard, task,
+                                             jax.random.split(jax.random.PRNGKey(seed), 2), None, switches)
+        sizes.append(closed_loop.run_placed._cache_size())
+    # the first run compiles the loop (unless a test before it in this process did), the second reuses it
+    assert sizes[1] >= 1 and sizes[1] - sizes[0] <= 1 and sizes[2] == sizes[1]
+    assert not [r for r in caplog.records if "Compiling" in r.getMessage() and "run_placed" in r.getMessage()]
+    assert records.state.shape == (2, env.max_steps, 4) and records.mismatch.shape == (2, env.max_steps, 3)
+    assert np.all(np.isfinite(np.asarray(records.state)))
 
 
 @pytest.mark.slow

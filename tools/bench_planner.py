@@ -48,8 +48,8 @@ class PlannerBench:
     """Timed calls of one variant in a row, after one untimed call that follows the variant before (the turns go round the variants until each has --repeats): a car's controller calls one executable step after step, and a call right after another executable's cost 0.1-0.17 ms more on one H100 host, even a no-op's, 0.01-0.03 ms on another (docs/benchmarks.md). 1: every call follows another variant's. The chained loops are timed the same way; rows say `burst`."""
     compare_graphs: bool = False
     """Also time each per-call plan compiled with XLA's default options, which on a GPU run the whole plan as one CUDA graph, beside `dualguard.placement.jit_plan`'s (no graphs); rows say which in `cuda_graphs`."""
-    waits: tuple[Literal["outputs", "u", "host", "pinned", "controller"], ...] = ("outputs",)
-    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it), 'controller' (`u = dualguard.controller.Controller(...)(x)`: as 'pinned', with the planner state and the plan info each packed into one buffer; no CUDA-graph variant). Several give one row each (`wait`)."""
+    waits: tuple[Literal["outputs", "u", "host", "pinned", "controller", "controller_blocking"], ...] = ("outputs",)
+    """How each timed call waits: 'outputs' (until every output of the plan is ready), 'u' (until the control is), 'host' (until the control is copied to host memory, as a controller that sends it to a car must), 'pinned' (the plan returns the control in pinned host memory, `dualguard.placement.jit_plan(config, control_to_host=True)`, and NumPy reads it), 'controller' (`u = dualguard.controller.Controller(...)(x)`: as 'pinned', with the planner state and the plan info each packed into one buffer, and on a GPU polling for `u` rather than blocking on it; no CUDA-graph variant), 'controller_blocking' (the same Controller blocking on `u` on every device, `poll=False`). Several give one row each (`wait`)."""
     lookup_kernels: tuple[Literal["auto", "xla", "native"], ...] = ("auto",)
     """How the scan rollout reads the value grid on a CPU, in the sample filter and the BRT and Shield costs (`MPPIConfig.lookup_kernel`): 'auto' (the compiled kernels of `dualguard.native` where they can be built), 'xla' (XLA's gather), 'native'. Several are timed in turn; rows say the one that ran in `lookup_kernel` ('native' where a kernel read the grid, else 'xla'; null for a controller that reads no grid in its rollout, or on a Pallas backend)."""
     record: bool = False
@@ -112,7 +112,7 @@ class PlannerBench:
             kinds = self.lookup_kernels if not kernel else ("auto",)
             variants = [(name, block, graphs, wait, kind) for block in blocks for graphs in graph_modes
                         for wait in self.waits for kind in kinds for name in names
-                        if not (graphs and wait == "controller")]
+                        if not (graphs and wait.startswith("controller"))]
             steps, calls, chains, resolved, lookup_kernel = {}, {}, {}, {}, {}
             for name, block, graphs, wait, kind in variants:
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
@@ -121,9 +121,10 @@ class PlannerBench:
                 state = mppi.init(cfg, jax.random.PRNGKey(0))
                 resolved[name, block] = cfg.program_samples
                 lookup_kernel[name, kind] = _lookup_kernel_of(cfg, guard)
-                if wait == "controller":
-                    calls[name, block, graphs, wait, kind] = functools.partial(
-                        Controller(cfg, guard, task, jax.random.PRNGKey(0), split), placed_args[split][0])
+                if wait.startswith("controller"):
+                    car = Controller(cfg, guard, task, jax.random.PRNGKey(0), split,
+                                     poll=False if wait == "controller_blocking" else None)
+                    calls[name, block, graphs, wait, kind] = functools.partial(car, placed_args[split][0])
                 else:
                     executable = (name, block, graphs, wait == "pinned", kind)
                     if executable not in steps:

@@ -94,10 +94,10 @@ class Controller:
         if sample_devices is not None:
             sample_devices = tuple(sample_devices)
             placement.check_sample_split(config, sample_devices)
-        devices = sample_devices or (placement.default_device(),)
-        self.poll = all(d.platform != "cpu" for d in devices) if poll is None else bool(poll)
+        device = placement.default_device()
+        self.poll = all(d.platform != "cpu" for d in sample_devices or (device,)) if poll is None else bool(poll)
         key_like = jax.ShapeDtypeStruct(jnp.shape(key), jnp.asarray(key).dtype)
-        self._step, self.layout = _packed_step(config, placement.default_device(), sample_devices, key_like)
+        self._step, self.layout = _packed_step(config, device, sample_devices, key_like)
         self._config = config
         self._args = placement.replicate((guard, task), sample_devices)
         self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)

@@ -19,7 +19,9 @@ API::
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
+import warnings
 from typing import Any, Literal
 
 import jax
@@ -61,8 +63,9 @@ class MPPIConfig:
         repair_steps: Shield-MPPI repair: gradient steps on the executed control.
         repair_rate: repair step length as a fraction of each control's range.
         initial_control: ``(nu,)`` warm-start control (default: the box centre).
-        backend: rollout implementation: ``auto`` (Pallas on GPU, scan elsewhere),
-            ``scan``, ``pallas`` or ``pallas_interpret`` (the kernel on CPU, for tests).
+        backend: rollout implementation: ``auto`` (Pallas on GPU where JAX has Pallas's
+            Triton backend, scan elsewhere), ``scan``, ``pallas`` or ``pallas_interpret``
+            (the kernel on CPU, for tests).
         block: samples per Pallas program, a power of two, or None for the default:
             16 with the sample filter, 32 without. A program of up to 32 samples runs as
             one warp. At 16 two threads share each sample, and the value lookup that a
@@ -292,22 +295,53 @@ class PlanInfo:
     finite_samples: jax.Array
 
 
+_NO_TRITON = (f"this JAX ({jax.__version__}) has no Pallas Triton backend (jax.experimental.pallas.triton), "
+              f"which the fused rollout compiles with")
+
+
+def pallas_triton_available() -> bool:
+    """Whether this JAX has Pallas's Triton backend, which the fused rollout compiles with
+    (JAX 0.11 deprecates it, to be removed in a later version)."""
+    try:
+        importlib.import_module("jax.experimental.pallas.triton")
+    except ImportError:
+        return False
+    return True
+
+
 def resolve_backend(backend: str) -> str:
-    """The rollout backend ``backend`` names here: ``auto`` is the fused kernel on a GPU and
-    the scan elsewhere."""
+    """The rollout backend ``backend`` names here: ``auto`` is the fused kernel on a GPU
+    (the scan, with a warning, where this JAX lacks Pallas's Triton backend) and the scan
+    elsewhere."""
     if backend != "auto":
         return backend
-    return "pallas" if jax.default_backend() == "gpu" else "scan"
+    if jax.default_backend() != "gpu":
+        return "scan"
+    if not pallas_triton_available():
+        warnings.warn(f"{_NO_TRITON}; backend 'auto' rolls out with the scan (on a GPU about 1 ms of kernel "
+                      f"launches a plan at H = 100)", stacklevel=2)
+        return "scan"
+    return "pallas"
 
 
 def check_backend(backend: str) -> None:
     """Refuses an unknown rollout backend, or the compiled kernel where JAX has no GPU
-    (Triton compiles only for one), before anything is built with it."""
+    (Triton compiles only for one) or no Pallas Triton backend, before anything is built
+    with it."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if backend == "pallas" and jax.default_backend() != "gpu":
         raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
                          f"scan, or pallas_interpret (the kernel interpreted, slow)")
+    if backend == "pallas":
+        require_pallas_triton()
+
+
+def require_pallas_triton() -> None:
+    """ValueError naming what to do where :func:`pallas_triton_available` is False."""
+    if not pallas_triton_available():
+        raise ValueError(f"backend 'pallas': {_NO_TRITON}; use auto or scan, or a JAX that has it (0.10 and "
+                         f"0.11 do)")
 
 
 def init(config: MPPIConfig, key: jax.Array) -> PlannerState:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import logging
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -143,6 +144,29 @@ def test_fused_kernel_equals_scan(problem, name, block):
     np.testing.assert_allclose(np.asarray(fused.states), np.asarray(scan.states), atol=1e-5)
     np.testing.assert_allclose(np.asarray(fused.controls), np.asarray(scan.controls), atol=1e-6)
     np.testing.assert_allclose(np.asarray(fused.costs), np.asarray(scan.costs), rtol=1e-5)
+
+
+def test_without_pallas_triton_auto_rolls_out_the_scan_and_pallas_is_refused(problem, monkeypatch):
+    """JAX 0.11 deprecates Pallas's Triton backend, which the fused kernel compiles with.
+    Where it is gone, ``auto`` on a GPU warns and rolls out the scan, and ``pallas`` is
+    refused by name, by the option check and by the kernel itself."""
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base)
+    noise = mppi.sample_noise(cfg, jax.random.PRNGKey(1))
+    nominal = mppi.init(cfg, jax.random.PRNGKey(0)).nominal
+    assert mppi.pallas_triton_available()
+    monkeypatch.setitem(sys.modules, "jax.experimental.pallas.triton", None)  # its import now fails
+    assert not mppi.pallas_triton_available()
+    refusal = r"backend 'pallas': this JAX \(.+\) has no Pallas Triton backend .+; use auto or scan"
+    with pytest.raises(ValueError, match=refusal):
+        mppi.rollout(cfg.with_(backend="pallas"), x0, nominal, noise, guard, task)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ValueError, match=refusal):
+        mppi.check_backend("pallas")
+    with pytest.warns(UserWarning, match="backend 'auto' rolls out with the scan"):
+        fallback = mppi.rollout(cfg.with_(backend="auto"), x0, nominal, noise, guard, task)
+    scan = mppi.rollout(cfg, x0, nominal, noise, guard, task)
+    np.testing.assert_array_equal(np.asarray(fallback.costs), np.asarray(scan.costs))
 
 
 def test_vmap_over_cars_and_compile_once(problem):

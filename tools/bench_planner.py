@@ -90,7 +90,8 @@ class PlannerBench:
             size_xla_cpu_pool(self.xla_cpu_threads)
         names = controllers.parse_controllers(self.controllers)
         one_device = self.sample_devices <= 1
-        backends = self.backends or (("scan", "pallas") if jax.default_backend() == "gpu" and one_device else ("scan",))
+        kernel_here = jax.default_backend() == "gpu" and one_device and mppi.pallas_triton_available()
+        backends = self.backends or (("scan", "pallas") if kernel_here else ("scan",))
         for b in backends:
             if b not in mppi.BACKENDS or b == "auto":
                 raise CommandError(f"unknown backend {b!r}; valid: scan, pallas, pallas_interpret")

@@ -318,8 +318,8 @@ def resolve_backend(backend: str) -> str:
     if jax.default_backend() != "gpu":
         return "scan"
     if not pallas_triton_available():
-        warnings.warn(f"{_NO_TRITON}; backend 'auto' rolls out with the scan (on a GPU about 1 ms of kernel "
-                      f"launches a plan at H = 100)", stacklevel=2)
+        warnings.warn(f"{_NO_TRITON}; backend 'auto' rolls out with the scan (on an H100 4-5 ms a plan at "
+                      f"K = 1000, H = 100, against 0.3 ms with the kernel)", stacklevel=2)
         return "scan"
     return "pallas"
 

@@ -102,9 +102,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
     in_specs += [_full_spec(jnp.shape(leaf)) for leaf in leaves]
     compiler_params = None
     if not interpret:
-        mppi.require_pallas_triton()
-        from jax.experimental.pallas import triton as plgpu
-
+        plgpu = mppi.require_pallas_triton()
         compiler_params = plgpu.CompilerParams(num_warps=max(1, min(4, block // 32)), num_stages=1)
     outputs = pl.pallas_call(
         kernel,

@@ -330,18 +330,21 @@ def check_backend(backend: str) -> None:
     with it."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-    if backend == "pallas" and jax.default_backend() != "gpu":
-        raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
-                         f"scan, or pallas_interpret (the kernel interpreted, slow)")
     if backend == "pallas":
+        if jax.default_backend() != "gpu":
+            raise ValueError(f"backend 'pallas' needs a GPU (JAX runs on {jax.default_backend()}); use auto or "
+                             f"scan, or pallas_interpret (the kernel interpreted, slow)")
         require_pallas_triton()
 
 
-def require_pallas_triton() -> None:
-    """ValueError naming what to do where :func:`pallas_triton_available` is False."""
-    if not pallas_triton_available():
+def require_pallas_triton():
+    """The module ``jax.experimental.pallas.triton``; ValueError naming what to do where
+    this JAX lacks it (:func:`pallas_triton_available` is False)."""
+    try:
+        return importlib.import_module("jax.experimental.pallas.triton")
+    except ImportError:
         raise ValueError(f"backend 'pallas': {_NO_TRITON}; use auto or scan, or a JAX that has it (0.10 and "
-                         f"0.11 do)")
+                         f"0.11 do)") from None
 
 
 def init(config: MPPIConfig, key: jax.Array) -> PlannerState:

@@ -295,7 +295,8 @@ class PlanInfo:
     finite_samples: jax.Array
 
 
-_NO_TRITON = (f"this JAX ({jax.__version__}) has no Pallas Triton backend (jax.experimental.pallas.triton), "
+_PALLAS_TRITON = "jax.experimental.pallas.triton"
+_NO_TRITON = (f"this JAX ({jax.__version__}) has no Pallas Triton backend ({_PALLAS_TRITON}), "
               f"which the fused rollout compiles with")
 
 
@@ -303,8 +304,8 @@ def pallas_triton_available() -> bool:
     """Whether this JAX has Pallas's Triton backend, which the fused rollout compiles with
     (JAX 0.11 deprecates it, to be removed in a later version)."""
     try:
-        importlib.import_module("jax.experimental.pallas.triton")
-    except ImportError:
+        require_pallas_triton()
+    except ValueError:
         return False
     return True
 
@@ -341,7 +342,7 @@ def require_pallas_triton():
     """The module ``jax.experimental.pallas.triton``; ValueError naming what to do where
     this JAX lacks it (:func:`pallas_triton_available` is False)."""
     try:
-        return importlib.import_module("jax.experimental.pallas.triton")
+        return importlib.import_module(_PALLAS_TRITON)
     except ImportError:
         raise ValueError(f"backend 'pallas': {_NO_TRITON}; use auto or scan, or a JAX that has it (0.10 and "
                          f"0.11 do)") from None

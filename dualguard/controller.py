@@ -7,6 +7,12 @@ output on an H200; docs/benchmarks.md, "Fewer buffers per call"). :func:`jit_pla
 (the state, ``u`` and the info's leaves); a :class:`Controller`'s call takes four (the state
 packed into one word array, ``x``, guard, task) and returns three (the packed state, ``u``
 in pinned host memory, the packed info): the same plan, to float32 rounding.
+
+Where the fused kernel rolls out (backend ``pallas``, no sample split), the packed state
+also holds the next call's perturbations in the kernel's layout, drawn at the end of the
+call before: the kernel reads them and the nominal sequence from the words in place, so
+the GPU starts with the rollout (on an H100 host that took 0.05-0.08 ms off DualGuard's
+call; docs/benchmarks.md, "The noise drawn a call ahead").
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dualguard import mppi, placement
+from dualguard import kernels, mppi, placement
 
 
 def pack_words(tree) -> jax.Array:
@@ -100,7 +106,8 @@ class Controller:
         self._step, self.layout = _packed_step(config, device, sample_devices, key_like)
         self._config = config
         self._args = placement.replicate((guard, task), sample_devices)
-        self._words = placement.replicate(pack_words(mppi.init(config, key)), sample_devices)
+        self._words = placement.replicate(_initial_words(config, mppi.init(config, key), sample_devices),
+                                          sample_devices)
         self._info_words = None
 
     def __call__(self, x) -> np.ndarray:
@@ -136,10 +143,43 @@ def _packed_step(config: mppi.MPPIConfig, device: jax.Device, sample_devices, ke
                else placement.replicated_options(split.mesh, control_to_host=True))
 
     def step(words, x, guard, task):
-        state, u, info = mppi.plan(config, unpack_words(words, layout), x, guard, task, sample_sharding=split)
+        state = unpack_words(words, layout)
+        if draws_ahead(config, sample_devices):
+            nominal_at, noise_at = word_offsets(layout)
+            inputs = mppi.PackedInputs(words, nominal_at, noise_at)
+            state, u, info = mppi.plan_with_noise(config, mppi.split_key(state)[0], x, guard, task, inputs)
+            words = with_next_noise(config, state)
+        else:
+            state, u, info = mppi.plan(config, state, x, guard, task, sample_sharding=split)
+            words = pack_words(state)
         if split is not None:  # gather the info's per-sample leaves first, as jit_plan's outputs are
             info = jax.lax.with_sharding_constraint(info, options["in_shardings"])
-        return pack_words(state), u, pack_words(check_packable(info, "the plan info"))
+        return words, u, pack_words(check_packable(info, "the plan info"))
 
     return jax.jit(step, in_shardings=options["in_shardings"], out_shardings=options["out_shardings"],
                    compiler_options=placement.PER_CALL_COMPILER_OPTIONS), layout
+
+
+def draws_ahead(config: mppi.MPPIConfig, sample_devices) -> bool:
+    """Whether a :class:`Controller` keeps the next call's perturbations in its words: where
+    the fused kernel rolls out, on one device."""
+    return sample_devices is None and config.resolved_backend() != "scan"
+
+
+def word_offsets(layout) -> tuple[int, int]:
+    """``(where the nominal sequence starts, how many words)`` in :func:`pack_words` of a
+    planner state of ``layout``."""
+    sizes = [int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(layout)]
+    first = [i for i, leaf in enumerate(jax.tree_util.tree_leaves(layout)) if leaf is layout.nominal][0]
+    return sum(sizes[:first]), sum(sizes)
+
+
+def with_next_noise(config: mppi.MPPIConfig, state: mppi.PlannerState) -> jax.Array:
+    """``state``'s words, then the perturbations that :func:`dualguard.mppi.plan` rolls out
+    from it, in the kernel's layout (:func:`dualguard.kernels.noise_layout`)."""
+    noise = kernels.noise_layout(config, mppi.sample_noise(config, mppi.split_key(state)[1]))
+    return jnp.concatenate([pack_words(state), _to_words(noise.reshape(-1))])
+
+
+def _initial_words(config: mppi.MPPIConfig, state: mppi.PlannerState, sample_devices) -> jax.Array:
+    return with_next_noise(config, state) if draws_ahead(config, sample_devices) else pack_words(state)

@@ -11,6 +11,11 @@ compute the same function (a test keeps them equal).
 
 Layouts: noise ``(H, nu, K)``, states ``(H + 1, nx, K)``, controls ``(H, nu, K)``,
 filter flags ``(H, K)``: the sample axis is last so each row is a contiguous vector.
+
+The nominal sequence and the noise may also come as :class:`~dualguard.mppi.PackedInputs`, the words of
+one vector that the kernel reads in place: a
+:class:`~dualguard.controller.Controller` keeps its planner state and the next call's
+noise so, and then nothing runs on the GPU before the kernel.
 """
 
 from __future__ import annotations
@@ -26,16 +31,32 @@ def _full_spec(shape):
     return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
 
 
+def padded_samples(config) -> int:
+    """``K`` rounded up to whole programs."""
+    return -(-config.samples // config.program_samples) * config.program_samples
+
+
+def noise_layout(config, noise: jax.Array) -> jax.Array:
+    """Perturbations ``(K, H, nu)`` in the kernel's layout ``(H, nu, K_pad)`` (zeros pad)."""
+    noise_t = jnp.transpose(noise, (1, 2, 0))
+    return jnp.pad(noise_t, ((0, 0), (0, 0), (0, padded_samples(config) - config.samples)))
+
+
 def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, interpret: bool = False) -> "mppi.Rollouts":
-    """Sample rollouts in one kernel; same contract as :func:`dualguard.mppi.rollout_scan`."""
+    """Sample rollouts in one kernel; same contract as :func:`dualguard.mppi.rollout_scan`,
+    except that ``noise`` may be :class:`~dualguard.mppi.PackedInputs` (whose nominal sequence is then the
+    one rolled out, ``nominal`` unused)."""
     model = config.model
     nx, nu = model.nx, model.nu
-    k, h, _ = noise.shape
+    k, h = config.samples, config.horizon
     block = config.program_samples
-    k_pad = -(-k // block) * block
-    noise_t = jnp.transpose(noise, (1, 2, 0))
-    if k_pad != k:
-        noise_t = jnp.pad(noise_t, ((0, 0), (0, 0), (0, k_pad - k)))
+    k_pad = padded_samples(config)
+    packed = noise if isinstance(noise, mppi.PackedInputs) else None
+    if packed is None:
+        inputs = [jnp.asarray(nominal, jnp.float32).reshape(-1), noise_layout(config, noise)]
+        specs = [_full_spec((h * nu,)), pl.BlockSpec((h, nu, block), lambda i: (0, 0, i))]
+    else:
+        inputs, specs = [packed.words], [_full_spec(packed.words.shape)]
     leaves, treedef = jax.tree_util.tree_flatten((guard, task, switches))
     for leaf in leaves:
         if jnp.ndim(leaf) != 1:
@@ -43,7 +64,17 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
     n_leaves = len(leaves)
     record = config.record
 
-    def kernel(x0_ref, nominal_ref, noise_ref, *refs):
+    def kernel(x0_ref, *refs):
+        if packed is None:
+            (nominal_ref, noise_ref), refs = refs[:2], refs[2:]
+            nominal_at = lambda j: nominal_ref[j]
+            noise_at = lambda t, i: noise_ref[t, i, :]
+        else:
+            words_ref, refs = refs[0], refs[1:]
+            as_float = lambda w: jax.lax.bitcast_convert_type(w, jnp.float32)
+            nominal_at = lambda j: as_float(words_ref[packed.nominal_at + j])
+            first = packed.noise_at + pl.program_id(0) * block
+            noise_at = lambda t, i: as_float(words_ref[pl.ds(first + (t * nu + i) * k_pad, block)])
         leaf_refs = refs[:n_leaves]
         outs = refs[n_leaves:]
         controls_ref, cost_ref, count_ref = outs[:3]
@@ -65,8 +96,8 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
             x, u_prev, v, total, count = carry
             cost, v_at_x = mppi.arrival_cost(config, guard_k, task_k, x, u_prev, v, switches_k)
             arrived = t > 0
-            nominal_t = tuple(nominal_ref[t * nu + i] for i in range(nu))
-            noise_step = tuple(noise_ref[t, i, :] for i in range(nu))
+            nominal_t = tuple(nominal_at(t * nu + i) for i in range(nu))
+            noise_step = tuple(noise_at(t, i) for i in range(nu))
             u, filtered = mppi.sampled_control(config, guard_k, x, nominal_t, noise_step, switches_k)
             x_next = model.step_parts(x, u, zero_d, config.dt)
             for i in range(nu):
@@ -78,7 +109,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
             return (x_next, u, jnp.where(arrived, v_at_x, v), jnp.where(arrived, total + cost, total),
                     count + filtered.astype(jnp.float32))
 
-        u_init = tuple(zeros + nominal_ref[i] for i in range(nu))
+        u_init = tuple(zeros + nominal_at(i) for i in range(nu))
         x, u_last, v, total, count = jax.lax.fori_loop(0, h, body, (x, u_init, v0, zeros, zeros))
         cost, _ = mppi.arrival_cost(config, guard_k, task_k, x, u_last, v, switches_k)
         cost_ref[:] = total + cost + task_k.terminal_cost(x)
@@ -98,7 +129,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
         out_shape += [jax.ShapeDtypeStruct((h + 1, nx, k_pad), jnp.float32),
                       jax.ShapeDtypeStruct((h, k_pad), jnp.float32)]
         out_specs += [pl.BlockSpec((h + 1, nx, block), lambda i: (0, 0, i)), pl.BlockSpec((h, block), lambda i: (0, i))]
-    in_specs = [_full_spec((nx,)), _full_spec((h * nu,)), pl.BlockSpec((h, nu, block), lambda i: (0, 0, i))]
+    in_specs = [_full_spec((nx,))] + specs
     in_specs += [_full_spec(jnp.shape(leaf)) for leaf in leaves]
     compiler_params = None
     if not interpret:
@@ -113,7 +144,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
         interpret=interpret,
         compiler_params=compiler_params,
         name="dualguard_rollout",
-    )(jnp.asarray(x0, jnp.float32), jnp.asarray(nominal, jnp.float32).reshape(-1), noise_t, *leaves)
+    )(jnp.asarray(x0, jnp.float32), *inputs, *leaves)
     controls, costs, count = outputs[:3]
     states = filtered = None
     if record:

@@ -19,6 +19,7 @@ API::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import math
 import warnings
@@ -256,6 +257,24 @@ class Rollouts:
     costs: jax.Array
     filtered: jax.Array | None
     filtered_steps: jax.Array
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["words"], meta_fields=["nominal_at", "noise_at"])
+@dataclasses.dataclass(frozen=True)
+class PackedInputs:
+    """A rollout's nominal sequence and noise as the words of one uint32 vector, which the
+    fused kernel reads in place (no copy of either before it; backend ``pallas``).
+
+    Attributes:
+        words: ``(n,)`` uint32; words ``nominal_at : nominal_at + H nu`` hold the nominal
+            sequence ``(H, nu)`` and words ``noise_at :`` the noise in the kernel's layout
+            (:func:`dualguard.kernels.noise_layout`), each as float32 bits. Other words are not read.
+        nominal_at, noise_at: static offsets.
+    """
+
+    words: jax.Array
+    nominal_at: int
+    noise_at: int
 
 
 @jax.tree_util.register_dataclass
@@ -561,6 +580,8 @@ def rollout(config: MPPIConfig, x0, nominal, noise, guard, task, switches: Switc
     """Dispatches to the configured rollout backend."""
     backend = config.resolved_backend()
     if backend == "scan":
+        if isinstance(noise, PackedInputs):
+            raise ValueError("packed rollout inputs are read by the fused kernel only (backend pallas), not by the scan")
         return rollout_scan(config, x0, nominal, noise, guard, task, switches)
     from dualguard import kernels
 
@@ -585,7 +606,7 @@ def softmax_weights(costs: jax.Array, temperature: float) -> tuple[jax.Array, ja
 def check_inputs(config: MPPIConfig, state: PlannerState, x, guard, task, switches=None, noise=None) -> None:
     """Shape checks at trace time (shapes are static, so this never runs inside a kernel)."""
     nx, nu, h = config.model.nx, config.model.nu, config.horizon
-    if noise is not None and jnp.shape(noise) != (config.samples, h, nu):
+    if noise is not None and not isinstance(noise, PackedInputs) and jnp.shape(noise) != (config.samples, h, nu):
         raise ValueError(f"noise must have shape (samples, horizon, nu) = {(config.samples, h, nu)}, "
                          f"got {jnp.shape(noise)}")
     if jnp.shape(x) != (nx,):
@@ -618,17 +639,24 @@ def plan(config: MPPIConfig, state: PlannerState, x, guard: ValueGrid | None, ta
         ``(next_state, u (nu,), info)``.
     """
     check_inputs(config, state, x, guard, task, switches)
-    key, sub = jax.random.split(state.key)
-    noise = sample_noise(config, sub)
+    state, key = split_key(state)
+    noise = sample_noise(config, key)
     if sample_sharding is not None:
         noise = jax.lax.with_sharding_constraint(noise, sample_sharding)
-    return plan_with_noise(config, PlannerState(state.nominal, key), x, guard, task, noise, switches,
-                           sample_sharding)
+    return plan_with_noise(config, state, x, guard, task, noise, switches, sample_sharding)
+
+
+def split_key(state: PlannerState) -> tuple[PlannerState, jax.Array]:
+    """``(state with the next plan's key, the key of this plan's perturbations)``, as
+    :func:`plan` splits them."""
+    key, sub = jax.random.split(state.key)
+    return PlannerState(state.nominal, key), sub
 
 
 def plan_with_noise(config: MPPIConfig, state: PlannerState, x, guard, task, noise, switches=None,
                     sample_sharding: jax.sharding.NamedSharding | None = None):
-    """:func:`plan` with given perturbations ``noise (K, H, nu)`` (for reference tests)."""
+    """:func:`plan` with given perturbations ``noise (K, H, nu)`` (for reference tests), or
+    with :class:`PackedInputs` (whose nominal sequence must be ``state.nominal``)."""
     check_inputs(config, state, x, guard, task, switches, noise)
     model = config.model
     x = jnp.asarray(x, jnp.float32)

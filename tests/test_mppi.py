@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dualguard import mppi, placement
+from dualguard import kernels, mppi, placement
 from dualguard.controller import Controller, pack_words, unpack_words
 from dualguard.controllers import CONTROLLER_NAMES, controller_config, parse_controllers
 from dualguard.dynamics import KinematicBicycle
@@ -169,6 +169,24 @@ def test_without_pallas_triton_auto_rolls_out_the_scan_and_pallas_is_refused(pro
     np.testing.assert_array_equal(np.asarray(fallback.costs), np.asarray(scan.costs))
 
 
+def test_packed_inputs_roll_out_as_the_arrays_and_only_in_the_kernel(problem):
+    """The nominal sequence and the noise read from one vector of words, at offsets, roll
+    out as the same arrays given apart; the scan refuses such inputs by name."""
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base.with_(samples=40, backend=FUSED))
+    nominal = mppi.init(cfg, jax.random.PRNGKey(0)).nominal + jnp.linspace(0, 0.2, cfg.horizon)[:, None]
+    noise = mppi.sample_noise(cfg, jax.random.PRNGKey(1))
+    words = jnp.concatenate([jnp.arange(3, dtype=jnp.uint32), jax.lax.bitcast_convert_type(nominal.reshape(-1), jnp.uint32),
+                             jax.lax.bitcast_convert_type(kernels.noise_layout(cfg, noise).reshape(-1), jnp.uint32)])
+    packed = mppi.PackedInputs(words, nominal_at=3, noise_at=3 + nominal.size)
+    given = mppi.rollout(cfg, x0, nominal, noise, guard, task)
+    read = mppi.rollout(cfg, x0, None, packed, guard, task)
+    for field in ("states", "controls", "costs", "filtered", "filtered_steps"):
+        np.testing.assert_array_equal(np.asarray(getattr(read, field)), np.asarray(getattr(given, field)), err_msg=field)
+    with pytest.raises(ValueError, match="packed rollout inputs are read by the fused kernel only"):
+        mppi.rollout(cfg.with_(backend="scan"), x0, nominal, packed, guard, task)
+
+
 def test_vmap_over_cars_and_compile_once(problem):
     base, guard, task, _ = problem
     cfg = controller_config("dualguard", base)
@@ -262,14 +280,18 @@ def test_timed_plan_chains_the_state(problem):
     np.testing.assert_array_equal(np.asarray(timed.state.key), np.asarray(state.key))
 
 
-@pytest.mark.parametrize("name", ["obs_penalty", "shield_mppi", "dualguard"])
-def test_controller_plans_as_jit_plan(problem, name, caplog):
+@pytest.mark.parametrize("name, backend", [(name, "scan") for name in ("obs_penalty", "shield_mppi", "dualguard")]
+                         + [(name, FUSED) for name in ("obs_penalty", "dualguard")])
+def test_controller_plans_as_jit_plan(problem, name, backend, caplog):
     """Each Controller call is ``jit_plan``'s call from the car's own state: the same ``u``
     (as a NumPy array), next state and info, to float32 rounding (bitwise on the CPU; a GPU
     may fuse the packed executable's sums differently); the state chains, and a chained
-    call compiles nothing."""
+    call compiles nothing. With the fused kernel the car draws each call's perturbations
+    at the end of the call before, into its words: they are the ones ``jit_plan`` draws
+    (its weights then agree to 1e-4: exp(-S / lambda) scales the costs' rounding, which
+    differs where XLA fuses the kernel's steps with other operations)."""
     base, guard, task, x0 = problem
-    cfg = controller_config(name, base)
+    cfg = controller_config(name, base.with_(backend=backend))
     step = placement.jit_plan(cfg, control_to_host=True)
     car = Controller(cfg, guard, task, jax.random.PRNGKey(5))
     assert car.info is None
@@ -284,7 +306,7 @@ def test_controller_plans_as_jit_plan(problem, name, caplog):
         np.testing.assert_allclose(np.asarray(car.state.nominal), np.asarray(state.nominal), rtol=0, atol=1e-5)
         for field in ("costs", "weights", "filter_fraction", "value", "nominal"):
             np.testing.assert_allclose(np.asarray(getattr(car.info, field)), np.asarray(getattr(info, field)),
-                                       rtol=1e-5, atol=1e-6, err_msg=field)
+                                       rtol=1e-5 if backend == "scan" else 1e-4, atol=1e-6, err_msg=field)
         for field in ("output_filtered", "state_ok", "finite_samples"):
             assert getattr(car.info, field).dtype == getattr(info, field).dtype, field
             assert getattr(car.info, field) == getattr(info, field), field

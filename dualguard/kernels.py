@@ -12,8 +12,8 @@ compute the same function (a test keeps them equal).
 Layouts: noise ``(H, nu, K)``, states ``(H + 1, nx, K)``, controls ``(H, nu, K)``,
 filter flags ``(H, K)``: the sample axis is last so each row is a contiguous vector.
 
-The nominal sequence and the noise may also come as :class:`~dualguard.mppi.PackedInputs`, the words of
-one vector that the kernel reads in place: a
+The nominal sequence and the noise may also come as :class:`~dualguard.mppi.PackedInputs`,
+the words of one vector that the kernel reads in place: a
 :class:`~dualguard.controller.Controller` keeps its planner state and the next call's
 noise so, and then nothing runs on the GPU before the kernel.
 """
@@ -42,10 +42,24 @@ def noise_layout(config, noise: jax.Array) -> jax.Array:
     return jnp.pad(noise_t, ((0, 0), (0, 0), (0, padded_samples(config) - config.samples)))
 
 
+def check_packed(packed: "mppi.PackedInputs", nominal_words: int, noise_words: int) -> None:
+    """ValueError unless ``packed`` holds a 1-D uint32 vector with ``nominal_words`` words
+    at ``nominal_at`` and ``noise_words`` at ``noise_at`` (the kernel does not check its
+    reads)."""
+    shape, dtype = jnp.shape(packed.words), jnp.result_type(packed.words)
+    if len(shape) != 1 or dtype != jnp.uint32:
+        raise ValueError(f"packed rollout inputs must be a 1-D uint32 vector, got {dtype}{list(shape)}")
+    for name, start, size in (("nominal sequence", packed.nominal_at, nominal_words),
+                              ("noise", packed.noise_at, noise_words)):
+        if start < 0 or start + size > shape[0]:
+            raise ValueError(f"packed rollout inputs: the {name}'s {size} words from word {start} do not fit "
+                             f"in the {shape[0]} words given")
+
+
 def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, interpret: bool = False) -> "mppi.Rollouts":
     """Sample rollouts in one kernel; same contract as :func:`dualguard.mppi.rollout_scan`,
-    except that ``noise`` may be :class:`~dualguard.mppi.PackedInputs` (whose nominal sequence is then the
-    one rolled out, ``nominal`` unused)."""
+    except that ``noise`` may be :class:`~dualguard.mppi.PackedInputs` (whose nominal
+    sequence is then the one rolled out, ``nominal`` unused)."""
     model = config.model
     nx, nu = model.nx, model.nu
     k, h = config.samples, config.horizon
@@ -56,6 +70,7 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
         inputs = [jnp.asarray(nominal, jnp.float32).reshape(-1), noise_layout(config, noise)]
         specs = [_full_spec((h * nu,)), pl.BlockSpec((h, nu, block), lambda i: (0, 0, i))]
     else:
+        check_packed(packed, h * nu, h * nu * k_pad)
         inputs, specs = [packed.words], [_full_spec(packed.words.shape)]
     leaves, treedef = jax.tree_util.tree_flatten((guard, task, switches))
     for leaf in leaves:

@@ -185,6 +185,11 @@ def test_packed_inputs_roll_out_as_the_arrays_and_only_in_the_kernel(problem):
         np.testing.assert_array_equal(np.asarray(getattr(read, field)), np.asarray(getattr(given, field)), err_msg=field)
     with pytest.raises(ValueError, match="packed rollout inputs are read by the fused kernel only"):
         mppi.rollout(cfg.with_(backend="scan"), x0, nominal, packed, guard, task)
+    short = mppi.PackedInputs(words[:-1], packed.nominal_at, packed.noise_at)
+    with pytest.raises(ValueError, match=r"the noise's 1152 words from word 27 do not fit in the 1178 words given"):
+        mppi.rollout(cfg, x0, None, short, guard, task)
+    with pytest.raises(ValueError, match=r"must be a 1-D uint32 vector, got float32\[1179\]"):
+        mppi.rollout(cfg, x0, None, mppi.PackedInputs(words.astype(jnp.float32), 3, 27), guard, task)
 
 
 def test_vmap_over_cars_and_compile_once(problem):

@@ -11,7 +11,7 @@ in pinned host memory, the packed info): the same plan, to float32 rounding.
 Where the fused kernel rolls out (backend ``pallas``, no sample split), the packed state
 also holds the next call's perturbations in the kernel's layout, drawn at the end of the
 call before: the kernel reads them and the nominal sequence from the words in place, so
-the GPU starts with the rollout (on two H100 hosts that took 0.03-0.08 ms off
+the GPU starts with the rollout (on three H100 hosts that took 0.01-0.08 ms off
 DualGuard's call; docs/benchmarks.md, "The noise drawn a call ahead").
 """
 

@@ -15,3 +15,15 @@ def pallas_grids(jaxpr) -> list[tuple[int, ...]]:
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
             grids.extend(pallas_grids(sub))
     return grids
+
+
+def pallas_calls(jaxpr) -> list[tuple]:
+    """``(enclosing Jaxpr, equation)`` of every ``pallas_call`` in ``jaxpr``, nested ones
+    included, in program order."""
+    calls = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            calls.append((jaxpr, eqn))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            calls.extend(pallas_calls(sub))
+    return calls

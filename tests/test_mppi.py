@@ -16,7 +16,7 @@ from dualguard.dynamics import KinematicBicycle
 from dualguard.filters import shield_repair
 from dualguard.grid import GridSpec, ValueGrid
 from dualguard.tasks import NavigationTask
-from tests import reference_mppi
+from tests import jaxprs, reference_mppi
 
 OBSTACLE = (1.0, 0.0, 0.5)
 
@@ -190,6 +190,22 @@ def test_packed_inputs_roll_out_as_the_arrays_and_only_in_the_kernel(problem):
         mppi.rollout(cfg, x0, None, short, guard, task)
     with pytest.raises(ValueError, match=r"must be a 1-D uint32 vector, got float32\[1179\]"):
         mppi.rollout(cfg, x0, None, mppi.PackedInputs(words.astype(jnp.float32), 3, 27), guard, task)
+
+
+def test_a_fused_controller_computes_nothing_for_the_kernel_before_it(problem):
+    """With the fused kernel, a Controller hands the kernel its inputs as they are: every
+    operand of the rollout is an argument of the call (the words hold the nominal sequence
+    and the noise drawn a call ahead), where ``jit_plan``'s rollout gets noise drawn in
+    the call."""
+    base, guard, task, x0 = problem
+    cfg = controller_config("dualguard", base.with_(samples=40, backend=FUSED))
+    car = Controller(cfg, guard, task, jax.random.PRNGKey(5))
+    [(program, rollout)] = jaxprs.pallas_calls(car._step.trace(car._words, x0, *car._args).jaxpr.jaxpr)
+    assert set(rollout.invars) <= set(program.invars)
+    assert rollout.invars[1] is program.invars[0], "the kernel reads the car's words in place"
+    state = mppi.init(cfg, jax.random.PRNGKey(5))
+    [(program, rollout)] = jaxprs.pallas_calls(placement.jit_plan(cfg).trace(state, x0, guard, task).jaxpr.jaxpr)
+    assert not set(rollout.invars) <= set(program.invars)
 
 
 def test_vmap_over_cars_and_compile_once(problem):

@@ -169,8 +169,9 @@ def draws_ahead(config: mppi.MPPIConfig, sample_devices) -> bool:
 def word_offsets(layout) -> tuple[int, int]:
     """``(where the nominal sequence starts, how many words)`` in :func:`pack_words` of a
     planner state of ``layout``."""
-    sizes = [int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(layout)]
-    first = [i for i, leaf in enumerate(jax.tree_util.tree_leaves(layout)) if leaf is layout.nominal][0]
+    leaves = jax.tree_util.tree_leaves(layout)
+    sizes = [int(np.prod(leaf.shape)) for leaf in leaves]
+    first = next(i for i, leaf in enumerate(leaves) if leaf is layout.nominal)
     return sum(sizes[:first]), sum(sizes)
 
 

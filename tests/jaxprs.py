@@ -8,13 +8,7 @@ import jax.extend.core
 def pallas_grids(jaxpr) -> list[tuple[int, ...]]:
     """The launch grid of every ``pallas_call`` in ``jaxpr`` (a ``Jaxpr``), nested ones
     included, in program order."""
-    grids = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "pallas_call":
-            grids.append(eqn.params["grid_mapping"].grid)
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            grids.extend(pallas_grids(sub))
-    return grids
+    return [eqn.params["grid_mapping"].grid for _, eqn in pallas_calls(jaxpr)]
 
 
 def pallas_calls(jaxpr) -> list[tuple]:

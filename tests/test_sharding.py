@@ -79,7 +79,8 @@ def test_a_two_process_job_of_four_devices_gives_the_one_device_results(tmp_path
             p.kill()
     for name, p in procs.items():
         assert p.returncode == 0, (name, done[name][1][-3000:])
-    assert "Shield-MPPI" in done["p0"][0] and "Shield-MPPI" not in done["p1"][0]  # Gloo may print a line
+    assert "Shield-MPPI" in done["p0"][0] and not done["p1"][0], done["p1"][0]
+    assert "[Gloo]" not in done["p0"][0], "Gloo's connection line went to stdout, with the table"
     assert "timing each planner" in done["p0"][1] and "timing each planner" not in done["p1"][1]
     assert not (tmp_path / "p1").exists()
     with np.load(tmp_path / "one" / "details.npz") as one, np.load(tmp_path / "p0" / "details.npz") as job_run:

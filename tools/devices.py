@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import pathlib
 import re
+import sys
 from typing import Iterable
 
 from tools.common import CommandError, check_at_least
@@ -200,7 +201,8 @@ def join_job(coordinator: str | None, num_processes: int | None, process_id: int
     What is not given comes from ``$JAX_COORDINATOR_ADDRESS`` or the cluster's scheduler
     (SLURM, Open MPI, Kubernetes, Cloud TPU); a job nothing describes is a CommandError
     saying which options to pass. CPU devices of different processes exchange arrays over
-    Gloo (JAX's CPU client has no cross-process collectives without it).
+    Gloo (JAX's CPU client has no cross-process collectives without it); Gloo's lines go
+    to stderr, the command's results alone to stdout.
     """
     import jax
 
@@ -223,3 +225,20 @@ def join_job(coordinator: str | None, num_processes: int | None, process_id: int
                            f"--coordinator HOST:PORT, --num-processes N and --process-id I (0 on the host at "
                            f"HOST), or run under a scheduler JAX reads (SLURM, Open MPI, Kubernetes, "
                            f"Cloud TPU)") from None
+    _native_stdout_to_stderr()
+
+
+def _native_stdout_to_stderr() -> None:
+    """From here on, what native code prints to stdout goes to stderr, while Python's
+    ``sys.stdout`` keeps the command's stdout for its results: Gloo announces every new
+    group of processes there (``[Gloo] Rank 0 is connected to ...``), in the middle of a
+    table. Nothing changes where either stream is not a file (a captured one)."""
+    try:
+        fd, log_fd = sys.stdout.fileno(), sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        return
+    sys.stdout.flush()
+    results = os.dup(fd)
+    os.dup2(log_fd, fd)
+    sys.stdout = os.fdopen(results, "w", buffering=1 if sys.stdout.line_buffering else -1,
+                           encoding=sys.stdout.encoding, errors=sys.stdout.errors)

@@ -89,9 +89,9 @@ class Controller:
 
     Each call plans from the state the previous one returned and returns ``u (nu,)`` as a
     NumPy array, read from pinned host memory. :attr:`state` unpacks the planner state and
-    :attr:`info` the last call's :class:`dualguard.mppi.PlanInfo`. A key or state that
-    cannot be packed (a typed key) is refused here, an info that cannot (64-bit leaves,
-    with ``jax_enable_x64``) when the first call compiles, each a ValueError naming the leaf.
+    :attr:`info` the last call's :class:`dualguard.mppi.PlanInfo`. A key, state or info
+    that cannot be packed (a typed key; 64-bit leaves, with ``jax_enable_x64``) is refused
+    here, a ValueError naming the leaf.
     """
 
     def __init__(self, config: mppi.MPPIConfig, guard, task, key: jax.Array, sample_devices=None,
@@ -106,6 +106,7 @@ class Controller:
         self._step, self.layout = _packed_step(config, device, sample_devices, key_like)
         self._config = config
         self._args = placement.replicate((guard, task), sample_devices)
+        check_packable(self._info_layout, "the plan info")
         self._words = placement.replicate(_initial_words(config, mppi.init(config, key), sample_devices),
                                           sample_devices)
         self._info_words = None

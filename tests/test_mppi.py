@@ -364,10 +364,9 @@ def test_packed_words_round_trip_and_refuse_what_they_cannot_hold(problem):
     refusal = r"the planner state's \.key is key<fry>; a Controller packs 32-bit and bool leaves only \(pass a raw key"
     with pytest.raises(ValueError, match=refusal):
         Controller(base, guard, task, jax.random.key(0))
-    with jax.enable_x64(True):  # the plan info then holds 64-bit floats, refused when the first call compiles
-        car = Controller(base, guard, task, jax.random.PRNGKey(0))
+    with jax.enable_x64(True):  # the plan info then holds 64-bit floats, refused before any call
         with pytest.raises(ValueError, match=r"the plan info's \.filter_fraction is float64; a Controller packs"):
-            car(np.zeros(3, np.float32))
+            Controller(base, guard, task, jax.random.PRNGKey(0))
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)

@@ -141,10 +141,13 @@ class EnvState:
 
 
 def reset(env: Env, key: jax.Array) -> EnvState:
-    """The car on the start line, rolling at ``config.start_speed``; randomisation drawn from ``key``."""
+    """The car on the start line, rolling at ``config.start_speed``; randomisation drawn from ``key``.
+
+    The car's MuJoCo state is :func:`sim.plant.start_state`, constants computed once
+    per scene and start, so a loop that starts episodes compiles no ``mjx.forward``."""
     pose = jnp.asarray(env.start_pose, jnp.float32)
     params = randomize.sample_params(env.config.randomization, key)
-    ps = plant_lib.reset(env.plant, pose, env.config.start_speed)
+    ps = plant_lib.start_state(env.plant, env.start_pose, env.config.start_speed)
     return EnvState(
         plant=ps, params=params, laps=events.lap_init(env.geom, pose[:2], env.config.laps),
         step=jnp.zeros((), jnp.int32), done=jnp.zeros((), bool), reason=jnp.int32(events.RUNNING),

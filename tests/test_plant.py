@@ -412,3 +412,29 @@ def test_sample_params_ranges_and_vmap():
         assert values.std() > 0.2 * (hi - lo)
     again = jax.vmap(R.sample_params, in_axes=(None, 0))(config, keys)
     np.testing.assert_array_equal(np.asarray(again.mass_scale), np.asarray(params.mass_scale))
+
+
+def test_a_start_state_is_the_reset_as_constants(plant, rollout, traces, scenario):
+    """``P.start_state`` (where ``sim.env`` starts an episode) is ``P.reset``'s pytree,
+    leaf for leaf in shape and dtype, with its coordinates; what C MuJoCo's mj_forward
+    derives agrees with MJX's, and the cars then drive the 2 s scenario as from
+    ``P.reset`` (the same compiled rollout). Traced with the plant itself traced, it adds
+    no operation: a loop that starts from it compiles no mjx.forward."""
+    starts = [P.start_state(plant, tuple(pose), speed) for pose, speed in zip(SCENARIO_POSES, SCENARIO_SPEEDS)]
+    states = jax.tree.map(lambda *leaves: jnp.stack(leaves), *starts)
+    ref, got = (jax.tree_util.tree_flatten_with_path(s)[0] for s in (scenario["states"], states))
+    assert [path for path, _ in ref] == [path for path, _ in got]
+    for (path, a), (_, b) in zip(ref, got):
+        assert (np.shape(a), jnp.result_type(a)) == (np.shape(b), jnp.result_type(b)), jax.tree_util.keystr(path)
+    data, ref_data = states.data, scenario["states"].data
+    for name in ("qpos", "qvel", "ctrl", "xpos", "xquat", "geom_xpos"):
+        np.testing.assert_allclose(np.asarray(getattr(data, name)), np.asarray(getattr(ref_data, name)),
+                                   atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(np.asarray(data.qacc_warmstart), np.asarray(ref_data.qacc_warmstart), atol=1e-2)
+    traced = len(traces["rollout"])
+    _, obs = rollout(plant, states, jnp.asarray(scenario["us"]), None)
+    np.testing.assert_allclose(np.asarray(obs), scenario["obs"], atol=2e-4)
+    assert len(traces["rollout"]) == traced, "the constants' shapes and dtypes are the reset's: nothing retraced"
+    pose, speed = tuple(SCENARIO_POSES[1]), SCENARIO_SPEEDS[1]
+    assert not jax.make_jaxpr(lambda p: P.start_state(p, pose, speed))(plant).eqns
+    assert len(jax.make_jaxpr(lambda p: P.reset(p, jnp.asarray(pose), speed))(plant).eqns) > 100

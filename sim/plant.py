@@ -527,18 +527,20 @@ def start_state(plant: Plant, pose: tuple[float, float, float], speed: float) ->
         speed: forward speed (m/s).
     """
     leaves, treedef = _start_leaves(plant.host, plant.config, plant.ids, plant.geometry,
-                                    tuple(float(v) for v in pose), float(speed))
+                                    tuple(float(v) for v in pose), float(speed),
+                                    jax.dtypes.canonicalize_dtype(float).name)
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(leaf) for leaf in leaves])
 
 
 @functools.lru_cache(maxsize=64)
 def _start_leaves(host: HostModel, config: PlantConfig, ids: PlantIds, geometry: CarGeometry,
-                  pose: tuple[float, float, float], speed: float):
+                  pose: tuple[float, float, float], speed: float, dtype: str):
     # Called while a loop is traced: the coordinates' (small) program is compiled as
     # usual and run eagerly (ensure_compile_time_eval), so no operation joins the trace.
+    # ``dtype`` is reset's (float32, or float64 under jax_enable_x64).
     plant = Plant(host=host, mjx_model=None, config=config, ids=ids, geometry=geometry)
     with jax.ensure_compile_time_eval():
-        args = (jnp.asarray(np.array(pose, np.float32)), jnp.asarray(np.float32(speed)))
+        args = (jnp.asarray(np.array(pose), dtype), jnp.asarray(speed, dtype))
     coordinates = jax.jit(functools.partial(_start_coordinates, plant)).lower(*args).compile()
     with jax.ensure_compile_time_eval():
         qpos, qvel, ctrl = (np.asarray(a, np.float64) for a in coordinates(*args))
@@ -548,9 +550,10 @@ def _start_leaves(host: HostModel, config: PlantConfig, ids: PlantIds, geometry:
         mujoco.mj_forward(m, d)
         d.qacc_warmstart[:] = d.qacc
         data = mjx.put_data(m, d, device=placement.default_device(), impl=config.impl)
-        state = PlantState(data=data, speed_cmd=jnp.float32(speed))
+        state = PlantState(data=data, speed_cmd=args[1])
         leaves, treedef = jax.tree_util.tree_flatten(state)
         return [np.asarray(leaf) for leaf in leaves], treedef
+
 
 def step(plant: Plant, state: PlantState, u: jax.Array,
          params: PlantParams | None = None) -> PlantState:

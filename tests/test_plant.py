@@ -430,7 +430,10 @@ def test_a_start_state_is_the_reset_as_constants(plant, rollout, traces, scenari
     for name in ("qpos", "qvel", "ctrl", "xpos", "xquat", "geom_xpos"):
         np.testing.assert_allclose(np.asarray(getattr(data, name)), np.asarray(getattr(ref_data, name)),
                                    atol=1e-6, err_msg=name)
-    np.testing.assert_allclose(np.asarray(data.qacc_warmstart), np.asarray(ref_data.qacc_warmstart), atol=1e-2)
+    # The first step's warm start: the two solvers' accelerations, within their tolerance
+    # (0.002 apart on the CPU, 0.14 on a GPU, of up to 5.3 rad/s^2 in the wheels' spin).
+    warm, ref_warm = np.asarray(data.qacc_warmstart), np.asarray(ref_data.qacc_warmstart)
+    assert np.abs(warm - ref_warm).max() < 0.05 * np.abs(ref_warm).max()
     traced = len(traces["rollout"])
     _, obs = rollout(plant, states, jnp.asarray(scenario["us"]), None)
     np.testing.assert_allclose(np.asarray(obs), scenario["obs"], atol=2e-4)

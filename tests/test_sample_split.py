@@ -191,13 +191,22 @@ def test_nav_times_split_planners_and_runs_the_same_episodes(auto_devices, monke
             k: v for k, v in split["controllers"][name].items() if k not in timing}, name
 
 
-@pytest.mark.parametrize("samples, horizon, devices, split", [
+@pytest.mark.parametrize("samples, horizon, cores, split", [
     (250, 100, 2, 1), (500, 50, 2, 1), (500, 100, 2, 2), (1000, 50, 2, 2), (1000, 25, 2, 1), (1000, 100, 2, 2),
-    (4000, 100, 2, 2), (1000, 100, 1, 1), (1000, 100, 16, 4), (999, 100, 2, 1), (750, 100, 4, 3), (16, 8, 2, 1),
-    (4000, 100, 16, 16), (249, 101, 2, 1),
+    (4000, 100, 2, 2), (1000, 100, 1, 1), (999, 100, 2, 1), (16, 8, 2, 1), (249, 101, 2, 1),
+    # more than two cores: at most half of them, 12,500 sample steps each
+    (250, 100, 4, 2), (250, 50, 16, 1), (750, 100, 4, 2), (1000, 100, 3, 2), (1000, 100, 8, 4),
+    (1000, 100, 16, 8), (4000, 100, 16, 8), (750, 100, 16, 6), (999, 100, 16, 3),
 ])
-def test_auto_sample_devices_leaves_each_device_enough_sample_steps(samples, horizon, devices, split):
-    assert auto_sample_devices(samples, horizon, devices) == split
+def test_auto_sample_devices_leaves_each_device_enough_sample_steps(samples, horizon, cores, split):
+    assert auto_sample_devices(samples, horizon, cores) == split
+
+
+def test_auto_sample_devices_keeps_to_the_devices_there_are():
+    assert auto_sample_devices(1000, 100, 16, devices=2) == 2
+    assert auto_sample_devices(1000, 100, 16, devices=5) == 5
+    assert auto_sample_devices(1000, 100, 2, devices=4) == 2
+    assert auto_sample_devices(1000, 100, 16, devices=1) == 1
 
 
 def test_auto_keeps_one_device_where_jax_started_with_one():

@@ -65,7 +65,7 @@ class PlannerBench:
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
     sample_devices: int = 0
-    """Split each plan's K samples over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; on the 2-core CPU two from K = 1000 at H = 50 or K = 500 at H = 100); one device elsewhere. Rows say `sample_devices`."""
+    """Split each plan's K samples over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU of two cores, one device per core while each keeps at least 25,000 sample steps (K x H / devices; two from K = 1000 at H = 50 or K = 500 at H = 100); on more cores, at most half of them, with at least 12,500 each; one device elsewhere. Rows say `sample_devices`."""
 
     def run(self) -> int:
         check_at_least("--samples", self.samples)

@@ -15,12 +15,19 @@ from tools.common import CommandError, check_at_least
 
 SAMPLE_STEPS_PER_DEVICE = 25_000
 """``--sample-devices 0`` (auto) leaves each device at least this many of a plan's sample
-steps (K x H over the devices). On the 2-core CPU two devices planned a racing car faster
-than one from K x H = 50,000 (K = 1000 at H = 50, K = 500 at H = 100), about as fast at
-25,000 (K = 500, H = 50; K = 250, H = 100: faster one stop, slower another), and slower
-below, where their dispatch and all-reduces outweigh halving the rollout; the planar
-navigation's planner split as slower at K = 500, H = 50 and faster at K = 1000, H = 50
-(docs/benchmarks.md)."""
+steps (K x H over the devices) on a CPU of one or two cores. On the 2-core CPU two
+devices planned a racing car faster than one from K x H = 50,000 (K = 1000 at H = 50,
+K = 500 at H = 100), about as fast at 25,000 (K = 500, H = 50; K = 250, H = 100: faster
+one stop, slower another), and slower below, where their dispatch and all-reduces
+outweigh halving the rollout; the planar navigation's planner split as slower at
+K = 500, H = 50 and faster at K = 1000, H = 50 (docs/benchmarks.md)."""
+
+MANY_CORE_SAMPLE_STEPS_PER_DEVICE = 12_500
+"""The same on more than two cores, where auto also keeps to half of them
+(:func:`auto_sample_devices`). On a 16-core host, all its cores or 4 of them, two
+devices planned K = 250, H = 100 (12,500 sample steps each) faster than one, and on all
+16 K = 1000, H = 100 over 8 devices faster than over 4 (docs/benchmarks.md, "The split
+on more than two cores")."""
 
 
 def _jax_started() -> bool:
@@ -38,11 +45,23 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_sample_devices(samples: int, horizon: int, devices: int) -> int:
-    """What ``--sample-devices 0`` (auto) splits a plan of ``samples`` and ``horizon`` over,
-    given ``devices`` (one per core): the most that split the samples evenly with at least
-    :data:`SAMPLE_STEPS_PER_DEVICE` sample steps each, else 1."""
-    n = max(1, min(devices, samples * horizon // SAMPLE_STEPS_PER_DEVICE))
+def auto_sample_devices(samples: int, horizon: int, cores: int, devices: int | None = None) -> int:
+    """What ``--sample-devices 0`` (auto) splits a plan of ``samples`` and ``horizon`` over
+    on ``cores`` usable cores (and at most ``devices``, those JAX has, where given): the
+    most that split the samples evenly, each with at least :data:`SAMPLE_STEPS_PER_DEVICE`
+    sample steps on one or two cores, else 1. On more cores, at most half of them (two at
+    least), each with at least :data:`MANY_CORE_SAMPLE_STEPS_PER_DEVICE`: there a device
+    per core was no faster per call than half as many, and slower from 8 cores, the
+    host's dispatch competing with the rollouts (DualGuard at K = 1000, H = 100: 8.4-8.5
+    against 8.0-9.8 ms on 4 cores, 7.0-7.3 against 5.4-5.8 on 8; at K = 4000 on 16,
+    14.4-15.3 against 10.8-11.7)."""
+    if cores <= 2:
+        most, steps_each = cores, SAMPLE_STEPS_PER_DEVICE
+    else:
+        most, steps_each = max(2, cores // 2), MANY_CORE_SAMPLE_STEPS_PER_DEVICE
+    if devices is not None:
+        most = min(most, devices)
+    n = max(1, min(most, samples * horizon // steps_each))
     while samples % n:
         n -= 1
     return n
@@ -69,15 +88,15 @@ def ask_sample_devices(requested: int, plans: Iterable[tuple[int, int]], may_spl
 def sample_devices_for(requested: int, samples: int, horizon: int, may_split: bool = True) -> tuple | None:
     """After JAX starts, the devices one plan of ``samples`` and ``horizon`` splits over
     (``None``: one): the first ``requested`` (:func:`first_devices`), or for 0 (auto) the
-    CPU devices :func:`auto_sample_devices` picks from those there are, one per usable
-    core; none off a CPU, or where ``may_split`` is false."""
+    CPU devices :func:`auto_sample_devices` picks for this process's cores from those there
+    are; none off a CPU, or where ``may_split`` is false."""
     import jax
 
     if requested:
         return first_devices(requested)
     if not may_split or jax.default_backend() != "cpu":
         return None
-    return first_devices(auto_sample_devices(samples, horizon, min(len(jax.devices()), usable_cores())))
+    return first_devices(auto_sample_devices(samples, horizon, usable_cores(), len(jax.devices())))
 
 
 def _cores_for(n: int, option: str) -> tuple[list[int], list[int]]:

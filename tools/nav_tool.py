@@ -64,7 +64,7 @@ class NavCommand:
     force: bool = False
     """Replace an existing --out file."""
     sample_devices: int = 0
-    """Time each planner (comp. ms) with its K samples split over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; the scan rollout, so a CPU). On a CPU, JAX is started with this many CPU devices, one per core. 0 (auto): on a CPU, one device per usable core while each keeps at least 25,000 sample steps (K x H / devices; the default K = 250, H = 50 stays on one); one device elsewhere. The episodes run on one device either way, so the other columns do not change."""
+    """Time each planner (comp. ms) with its K samples split over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; the scan rollout, so a CPU). On a CPU, JAX is started with this many CPU devices, one per core. 0 (auto): on a CPU of two cores, one device per core while each keeps at least 25,000 sample steps (K x H / devices; the default K = 250, H = 50 stays on one); on more cores, at most half of them, with at least 12,500 each; one device elsewhere. The episodes run on one device either way, so the other columns do not change."""
 
     def validate(self) -> None:
         """Checks the numeric options (before anything is loaded or solved)."""

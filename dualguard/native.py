@@ -15,8 +15,8 @@ file. Where it cannot be built,
 ``MPPIConfig(lookup_kernel="auto")`` keeps XLA's lookup (with one warning) and
 ``lookup_kernel="native"`` raises :class:`NativeBuildError`.
 
-Both read a 3-D ``(x, y, theta)`` value grid, periodic in theta (the racing BRT,
-:func:`supports_grid`); the sample filter serves the kinematic bicycle
+Both read a 3-D ``(x, y, theta)`` value grid, periodic in theta (the racing BRT), of
+fewer than 2^31 table floats (:func:`supports_grid`); the sample filter serves the kinematic bicycle
 (:func:`supports`).
 """
 
@@ -164,11 +164,24 @@ def available() -> bool:
     return True
 
 
+MAX_TABLE_FLOATS = 2**31 - 1
+"""The largest value table the kernels read: they offset into it with 32-bit integers."""
+
+
+def table_floats(spec) -> int:
+    """The floats of the kernels' table of a ``(x, y, theta)`` grid: four channels a node,
+    the first heading repeated after the last."""
+    n0, n1, n2 = spec.shape
+    return n0 * n1 * (n2 + 1) * 4
+
+
 def supports_grid(guard) -> bool:
     """Whether the kernels read this guard: a ``(x, y, theta)`` value grid, periodic in
-    theta only, with the value's gradient."""
+    theta only, with the value's gradient, whose table has at most
+    :data:`MAX_TABLE_FLOATS` floats."""
     spec = guard.spec
-    return spec.ndim == 3 and tuple(spec.periodic) == (False, False, True) and guard.field.channels == 4
+    return (spec.ndim == 3 and tuple(spec.periodic) == (False, False, True) and guard.field.channels == 4
+            and table_floats(spec) <= MAX_TABLE_FLOATS)
 
 
 def supports(model, guard) -> bool:

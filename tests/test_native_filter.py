@@ -19,7 +19,7 @@ import pytest
 
 from dualguard import controllers, mppi, native, racing
 from dualguard.dynamics import DubinsCar, KinematicBicycle
-from dualguard.grid import GridSpec, ValueGrid
+from dualguard.grid import GridField, GridSpec, ValueGrid
 from tools.cli import main
 
 MODEL = KinematicBicycle()
@@ -190,6 +190,28 @@ def test_plans_with_the_kernel_equal_plans_with_xla(oval, name, reads):
         np.testing.assert_allclose(n_n, n_x, atol=1e-5)
         np.testing.assert_allclose(c_n, c_x, rtol=1e-5)
         assert abs(f_n - f_x) < 1e-3
+
+
+def test_a_table_past_32_bit_offsets_stays_on_xla():
+    """The kernels offset into the table with 32-bit integers (their own check fails the
+    call at run time): a grid whose table has more floats is read by XLA under auto and
+    refused up front, with the size, under native. Its table is abstract here (8 GiB)."""
+    assert native.table_floats(_guard().spec) == _guard().field.table.size  # the kernels' layout, as built
+
+    def guard_of(headings):
+        spec = GridSpec(lo=(0.0, 0.0, -math.pi), spacing=(0.01, 0.01, 2 * math.pi / headings),
+                        shape=(1024, 1024, headings), periodic=(False, False, True))
+        table = jax.ShapeDtypeStruct((native.table_floats(spec),), jnp.float32)
+        return ValueGrid(GridField(table, spec, 4, (-1.0, 0.0, 0.0, 0.0)))
+
+    largest, too_large = guard_of(510), guard_of(511)  # 2^31 - 2^22 and 2^31 floats
+    assert native.supports_grid(largest) and not native.supports_grid(too_large)
+    cfg = mppi.MPPIConfig(model=MODEL, filter_samples=True, lookup_kernel="auto")
+    assert mppi.native_lookups(cfg, too_large) == (False, False)
+    with pytest.raises(ValueError, match=r"reads value tables of at most 2147483647 floats \(32-bit offsets\); "
+                                         r"this grid of \(1024, 1024, 511\) nodes needs 2147483648: use "
+                                         r"lookup_kernel='xla' or a coarser grid"):
+        mppi.native_lookups(cfg.with_(lookup_kernel="native"), too_large)
 
 
 def test_settings_the_kernel_does_not_serve_are_refused():

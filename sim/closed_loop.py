@@ -154,8 +154,10 @@ def _run_impl(config, num_steps, batch, env, guard, task, keys, switches):
     sw_axis = None if switches is None else 0
     constrain = lambda tree: jax.tree_util.tree_map(lambda a: jax.lax.with_sharding_constraint(a, batch), tree)
     state, planner, loop_keys = constrain(jax.vmap(lambda k: start(config, env, k))(keys))
-    step = jax.vmap(lambda st, pl, k, sw: control_step(config, env, guard, task, st, pl, k, sw),
-                    in_axes=(0, 0, 0, sw_axis))
+    # Jitted, the step is traced once: its shapes (for the record buffers) come from the
+    # trace the loop body then reuses.
+    step = jax.jit(jax.vmap(lambda st, pl, k, sw: control_step(config, env, guard, task, st, pl, k, sw),
+                            in_axes=(0, 0, 0, sw_axis)))
     record_shape = jax.eval_shape(step, state, planner, loop_keys, switches)[2]
     buffers = constrain(jax.tree_util.tree_map(
         lambda a: jnp.zeros((a.shape[0], num_steps) + a.shape[1:], a.dtype), record_shape))

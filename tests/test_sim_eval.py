@@ -137,6 +137,27 @@ def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_
     assert cfg.program_samples == 16 and pallas_grids(traced.jaxpr.jaxpr) == [(cars, 2)]
 
 
+def test_a_closed_loop_traces_its_control_step_once(oval_env, oval_setup, monkeypatch):
+    """The loop sizes its record buffers from the step's shapes and then runs it: one
+    trace of the step serves both (two traces cost about 2 s of tracing a loop)."""
+    from dualguard import controllers
+
+    _, env = oval_env
+    traced_steps = []
+
+    def counted(*args):
+        traced_steps.append(1)
+        return control_step(*args)
+
+    control_step = closed_loop.control_step
+    monkeypatch.setattr(closed_loop, "control_step", counted)
+    cfg = controllers.controller_config("dualguard", oval_setup.base_config.with_(samples=8, horizon=3, record=False))
+    batch, keys, (env, guard, task) = closed_loop.mesh_placement(
+        jax.devices()[:1], jax.random.split(jax.random.PRNGKey(1), 2), (env, oval_setup.guard, oval_setup.task))
+    closed_loop.run_placed.trace(cfg, 2, batch, env, guard, task, keys, None)
+    assert len(traced_steps) == 1
+
+
 @pytest.fixture(scope="module")
 def towards_wall(oval_setup):
     """``(config, env, task, switches)`` of the headline's closed loop: the car starts

@@ -16,8 +16,8 @@ file. Where it cannot be built,
 ``lookup_kernel="native"`` raises :class:`NativeBuildError`.
 
 Both read a 3-D ``(x, y, theta)`` value grid, periodic in theta (the racing BRT), of
-fewer than 2^31 table floats (:func:`supports_grid`); the sample filter serves the kinematic bicycle
-(:func:`supports`).
+fewer than 2^31 table floats (:func:`supports_grid`); the sample filter serves the
+kinematic bicycle (:func:`supports`).
 """
 
 from __future__ import annotations

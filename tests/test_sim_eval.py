@@ -143,13 +143,12 @@ def test_a_closed_loop_traces_its_control_step_once(oval_env, oval_setup, monkey
     from dualguard import controllers
 
     _, env = oval_env
-    traced_steps = []
+    control_step, traced_steps = closed_loop.control_step, []
 
     def counted(*args):
         traced_steps.append(1)
         return control_step(*args)
 
-    control_step = closed_loop.control_step
     monkeypatch.setattr(closed_loop, "control_step", counted)
     cfg = controllers.controller_config("dualguard", oval_setup.base_config.with_(samples=8, horizon=3, record=False))
     batch, keys, (env, guard, task) = closed_loop.mesh_placement(

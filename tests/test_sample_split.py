@@ -157,10 +157,11 @@ def test_bench_planner_times_the_split_planner(two_devices):
 
 @pytest.mark.slow
 def test_auto_splits_where_each_device_keeps_enough_samples(auto_devices):
-    """With the default --sample-devices (auto), `eval` starts the CPU as one device per
-    usable core that K = 500, H = 100 fills with 25,000 sample steps each (two on the
-    2-core machine), times the planners split over them and runs the closed loop on one
-    device; `bench planner` then keeps K = 250 on one device and splits K = 500."""
+    """With the default --sample-devices (auto), `eval` starts the CPU with the devices
+    auto gives K = 500, H = 100 on this machine's cores (two on the 2-core machine, 25,000
+    sample steps each), times the planners split over them and runs the closed loop on
+    one device; `bench planner` in that process then splits K = 500 as eval did and keeps
+    K = 250 on one device (on the 2-core machine; on more cores, 12,500 each, two)."""
     out, folder, _ = auto_devices
     split = auto_sample_devices(500, 100, usable_cores())
     assert out["eval_code"] == 0 and out["bench_code"] == 0 and out["devices"] == split
@@ -168,7 +169,9 @@ def test_auto_splits_where_each_device_keeps_enough_samples(auto_devices):
     config = summary["config"]
     assert summary["comp_time_devices"] == split and config["closed_loop_devices"] == 1
     assert config["options"]["sample_devices"] == 0
-    assert [(r["samples"], r["sample_devices"]) for r in out["bench_rows"]] == [(250, 1), (500, split)]
+    small = auto_sample_devices(250, 100, usable_cores(), split)
+    assert small == 1 or usable_cores() > 2
+    assert [(r["samples"], r["sample_devices"]) for r in out["bench_rows"]] == [(250, small), (500, split)]
 
 
 @pytest.mark.slow
@@ -180,7 +183,7 @@ def test_nav_times_split_planners_and_runs_the_same_episodes(auto_devices, monke
     out, _, cache = auto_devices
     assert out["nav_code"] == 0
     split = out["nav"]
-    assert split["config"]["comp_time_devices"] == auto_sample_devices(1000, 50, usable_cores())
+    assert split["config"]["comp_time_devices"] == auto_sample_devices(1000, 50, usable_cores(), out["devices"])
     monkeypatch.setenv("DUALGUARD_CACHE", str(cache))
     assert main(["nav", *NAV_ARGS.split()]) == 0
     one = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

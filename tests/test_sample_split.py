@@ -25,8 +25,8 @@ from tools.devices import auto_sample_devices, refuse_kernel_split, sample_devic
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-# One fresh process: `bench planner --sample-devices 2` first (it starts JAX's CPU as two
-# devices), then the plans compared.
+# One fresh process: `bench planner --sample-devices 2 1` first (it starts JAX's CPU as
+# two devices), then the plans compared.
 SCRIPT = r"""
 import contextlib, io, json, sys
 from tools.cli import main
@@ -34,7 +34,7 @@ bench_out = io.StringIO()
 with contextlib.redirect_stdout(bench_out):
     bench_code = main(["bench", "planner", "--json", "--track", "oval", "--resolution", "0.2", "--headings", "16",
                        "--controllers", "obs_penalty,dualguard", "--samples", "16", "--horizons", "4",
-                       "--repeats", "2", "--inner-steps", "2", "--sample-devices", "2"])
+                       "--repeats", "2", "--inner-steps", "2", "--sample-devices", "2", "1"])
 import jax
 import numpy as np
 from dualguard import controllers, mppi, placement, racing
@@ -146,12 +146,14 @@ def test_two_devices_plan_as_one(two_devices):
 
 @pytest.mark.slow
 def test_bench_planner_times_the_split_planner(two_devices):
-    """`bench planner --sample-devices 2` starts JAX's CPU as two devices and times the
-    plans split over them (rows say so)."""
+    """`bench planner --sample-devices 2 1` starts JAX's CPU as two devices (the most either
+    count needs) and times, in turn in that one process, the plans split over both and
+    those on one (rows say which)."""
     out = two_devices
-    assert out["bench_code"] == 0
+    assert out["bench_code"] == 0 and out["devices"] == 2
     rows = out["bench_rows"]
-    assert [(r["controller"], r["sample_devices"]) for r in rows] == [("obs_penalty", 2), ("dualguard", 2)]
+    assert [(r["controller"], r["sample_devices"]) for r in rows] == [
+        ("obs_penalty", 2), ("dualguard", 2), ("obs_penalty", 1), ("dualguard", 1)]
     assert all(r["median_ms"] > 0 and r["device_ms"] > 0 for r in rows)
 
 
@@ -249,6 +251,8 @@ def test_sample_split_refuses_bad_device_lists():
     (["bench", "planner", "--sample-devices", "2", "--backends", "pallas_interpret"],
      "--sample-devices splits the scan rollout; --backends pallas_interpret runs on one device"),
     (["bench", "planner", "--sample-devices", "-1"], "--sample-devices must be 0 (auto) or more, got -1"),
+    (["bench", "planner", "--sample-devices", "1", "3", "--samples", "16"],
+     "--samples 16 does not split evenly over --sample-devices 3"),
     (["eval", "--sample-devices", "2", "--samples", "999"],
      "--samples 999 does not split evenly over --sample-devices 2"),
     (["eval", "--sample-devices", "2", "--backend", "pallas"],

@@ -64,8 +64,8 @@ class PlannerBench:
     """Pin the process to this many CPU cores (0: all). XLA sizes its CPU thread pool from the cores it may use; at K = 1000 one thread beats two on a 2-core machine, as a planner pinned to a core of a robot's computer would run."""
     xla_cpu_threads: int = 0
     """Run XLA's CPU work on this many threads (0: one per allowed core, XLA's default) without pinning the process: on the 2-core CPU one thread plans as fast or faster up to K = 1000, two at K = 4000 (docs/benchmarks.md). Rows say the pool's size in `xla_cpu_threads`."""
-    sample_devices: int = 0
-    """Split each plan's K samples over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. 0 (auto): on a CPU of two cores, one device per core while each keeps at least 25,000 sample steps (K x H / devices; two from K = 1000 at H = 50 or K = 500 at H = 100); on more cores, at most half of them, with at least 12,500 each; one device elsewhere. Rows say `sample_devices`."""
+    sample_devices: tuple[int, ...] = (0,)
+    """Split each plan's K samples over this many devices (`dualguard.placement.jit_plan(..., sample_devices=...)`; scan backend only). On a CPU, JAX is started with this many CPU devices, one per core, and each rolls out its share on its own core. Several counts are timed in turn in this one process (JAX starts with the most that any of them needs; a smaller split takes the first devices), so their ratios hold on a machine whose speed drifts: processes of one count differed by up to 50 % on a 16-core host (docs/benchmarks.md). 0 (auto): on a CPU of two cores, one device per core while each keeps at least 25,000 sample steps (K x H / devices; two from K = 1000 at H = 50 or K = 500 at H = 100); on more cores, at most half of them, with at least 12,500 each; one device elsewhere. Rows say `sample_devices`."""
 
     def run(self) -> int:
         check_at_least("--samples", self.samples)
@@ -83,13 +83,16 @@ class PlannerBench:
             raise CommandError("give --cpu-cores or --xla-cpu-threads, not both")
         if self.cpu_cores:
             pin_cores(self.cpu_cores)
-        check_sample_devices(self.sample_devices, self.samples, self.backends, "--backends")
-        ask_sample_devices(self.sample_devices, [(k, h) for k in self.samples for h in self.horizons],
-                           may_split=not self.backends or "scan" in self.backends)
+        check_some("--sample-devices", self.sample_devices)
+        for n in self.sample_devices:
+            check_sample_devices(n, self.samples, self.backends, "--backends")
+        plans = [(k, h) for k in self.samples for h in self.horizons]
+        for n in sorted(set(self.sample_devices)):  # each asks for at least its count: the most wins
+            ask_sample_devices(n, plans, may_split=not self.backends or "scan" in self.backends)
         if self.xla_cpu_threads:
             size_xla_cpu_pool(self.xla_cpu_threads)
         names = controllers.parse_controllers(self.controllers)
-        one_device = self.sample_devices <= 1
+        one_device = max(self.sample_devices) <= 1
         kernel_here = jax.default_backend() == "gpu" and one_device and mppi.pallas_triton_available()
         backends = self.backends or (("scan", "pallas") if kernel_here else ("scan",))
         for b in backends:
@@ -105,17 +108,20 @@ class PlannerBench:
         combos = [(b, h, k) for b in backends for h in self.horizons for k in self.samples]
         for backend, h, k in tqdm(combos, desc="planner bench", file=sys.stderr, leave=False):
             kernel = backend.startswith("pallas")
-            split = None if kernel else sample_devices_for(self.sample_devices, k, h)
-            if split not in placed_args:
-                placed_args[split] = placement.replicate((x0, guard, task), split)
+            splits = list(dict.fromkeys((None,) if kernel else
+                                        (sample_devices_for(n, k, h) for n in self.sample_devices)))
+            for split in splits:
+                if split not in placed_args:
+                    placed_args[split] = placement.replicate((x0, guard, task), split)
             blocks = (self.blocks or (None,)) if kernel else (None,)
             graph_modes = (False, True) if self.compare_graphs else (False,)
             kinds = self.lookup_kernels if not kernel else ("auto",)
-            variants = [(name, block, graphs, wait, kind) for block in blocks for graphs in graph_modes
-                        for wait in self.waits for kind in kinds for name in names
+            variants = [(name, block, graphs, wait, kind, split) for split in splits for block in blocks
+                        for graphs in graph_modes for wait in self.waits for kind in kinds for name in names
                         if not (graphs and wait.startswith("controller"))]
             steps, calls, chains, resolved, lookup_kernel = {}, {}, {}, {}, {}
-            for name, block, graphs, wait, kind in variants:
+            for variant in variants:
+                name, block, graphs, wait, kind, split = variant
                 cfg = controllers.controller_config(name, base.with_(samples=k, horizon=h, backend=backend,
                                                                      block=block, record=self.record,
                                                                      lookup_kernel=kind))
@@ -125,22 +131,24 @@ class PlannerBench:
                 if wait.startswith("controller"):
                     car = Controller(cfg, guard, task, jax.random.PRNGKey(0), split,
                                      poll=False if wait == "controller_blocking" else None)
-                    calls[name, block, graphs, wait, kind] = functools.partial(car, placed_args[split][0])
+                    calls[variant] = functools.partial(car, placed_args[split][0])
                 else:
-                    executable = (name, block, graphs, wait == "pinned", kind)
+                    executable = (name, block, graphs, wait == "pinned", kind, split)
                     if executable not in steps:
                         steps[executable] = _per_call_step(cfg, graphs, control_to_host=wait == "pinned",
                                                            sample_devices=split)
-                    calls[name, block, graphs, wait, kind] = ChainedPlan(
+                    calls[variant] = ChainedPlan(
                         steps[executable], placement.replicate(state, split), placed_args[split], _WAITS[wait])
-                if self.inner_steps and (name, block, kind) not in chains:
+                if self.inner_steps and (name, block, kind, split) not in chains:
                     chained = _chained_plans(cfg, guard, task, x0, self.inner_steps, split)
-                    chains[name, block, kind] = (lambda chained=chained, state=placement.replicate(state, split):
-                                                 jax.block_until_ready(chained(state)))
+                    chains[name, block, kind, split] = (
+                        lambda chained=chained, state=placement.replicate(state, split):
+                        jax.block_until_ready(chained(state)))
             chain_repeats = max(3, self.repeats // 10)
             per_call = time_interleaved(calls, self.repeats, burst=self.burst)
             per_chain = time_interleaved(chains, chain_repeats, burst=self.burst)
-            for name, block, graphs, wait, kind in variants:
+            for variant in variants:
+                name, block, graphs, wait, kind, split = variant
                 row = {"controller": name, "samples": k, "horizon": h, "backend": backend,
                        "block": resolved[name, block] if kernel else None,
                        "lookup_kernel": lookup_kernel[name, kind], "cuda_graphs": graphs, "wait": wait,
@@ -148,9 +156,9 @@ class PlannerBench:
                        "xla_cpu_threads": self.xla_cpu_threads or dev["cpu_count"],
                        "sample_devices": len(split) if split else 1, "platform": dev["backend"],
                        "device": dev["device"], "task": self.task, "filter_threshold": base.filter_threshold,
-                       **summarize_ms(per_call[name, block, graphs, wait, kind]), "inner_steps": self.inner_steps}
-                if (name, block, kind) in per_chain:
-                    row["device_ms"] = summarize_ms(per_chain[name, block, kind])["median_ms"] / self.inner_steps
+                       **summarize_ms(per_call[variant]), "inner_steps": self.inner_steps}
+                if (name, block, kind, split) in per_chain:
+                    row["device_ms"] = summarize_ms(per_chain[name, block, kind, split])["median_ms"] / self.inner_steps
                     row["chain_repeats"] = chain_repeats
                 rows.append(row)
                 if self.json:

@@ -435,14 +435,11 @@ def native_lookups(config: MPPIConfig, guard: ValueGrid | None, switches: Switch
     kind = config.lookup_kernel
     if kind == "xla" or guard is None or not (filtering or costing):
         return False, False
-    if not native.supports_grid(guard):
-        if kind != "native":
-            return False, False
-        if guard.spec.ndim == 3 and native.table_floats(guard.spec) > native.MAX_TABLE_FLOATS:
-            raise ValueError(f"lookup_kernel='native' reads value tables of at most {native.MAX_TABLE_FLOATS} "
-                             f"floats (32-bit offsets); this grid of {guard.spec.shape} nodes needs "
-                             f"{native.table_floats(guard.spec)}: use lookup_kernel='xla' or a coarser grid")
-        raise ValueError("lookup_kernel='native' needs a 3-D (x, y, theta) value grid periodic in theta only")
+    problem = native.grid_problem(guard)
+    if problem:
+        if kind == "native":
+            raise ValueError(f"lookup_kernel='native' {problem}")
+        return False, False
     if kind == "native":
         native.load()
     elif not (jax.default_backend() == "cpu" and native.available()):

@@ -175,13 +175,23 @@ def table_floats(spec) -> int:
     return n0 * n1 * (n2 + 1) * 4
 
 
-def supports_grid(guard) -> bool:
-    """Whether the kernels read this guard: a ``(x, y, theta)`` value grid, periodic in
-    theta only, with the value's gradient, whose table has at most
-    :data:`MAX_TABLE_FLOATS` floats."""
+def grid_problem(guard) -> str | None:
+    """Why the kernels cannot read this guard, completing ``lookup_kernel='native' ...``;
+    None where they can: a ``(x, y, theta)`` value grid, periodic in theta only, with the
+    value's gradient, whose table has at most :data:`MAX_TABLE_FLOATS` floats."""
     spec = guard.spec
-    return (spec.ndim == 3 and tuple(spec.periodic) == (False, False, True) and guard.field.channels == 4
-            and table_floats(spec) <= MAX_TABLE_FLOATS)
+    if not (spec.ndim == 3 and tuple(spec.periodic) == (False, False, True) and guard.field.channels == 4):
+        return "needs a 3-D (x, y, theta) value grid periodic in theta only"
+    floats = table_floats(spec)
+    if floats > MAX_TABLE_FLOATS:
+        return (f"reads value tables of at most {MAX_TABLE_FLOATS} floats (32-bit offsets); this grid of "
+                f"{spec.shape} nodes needs {floats}: use lookup_kernel='xla' or a coarser grid")
+    return None
+
+
+def supports_grid(guard) -> bool:
+    """Whether the kernels read this guard (:func:`grid_problem` finds nothing)."""
+    return grid_problem(guard) is None
 
 
 def supports(model, guard) -> bool:

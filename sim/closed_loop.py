@@ -155,9 +155,13 @@ def _run_impl(config, num_steps, batch, env, guard, task, keys, switches):
     constrain = lambda tree: jax.tree_util.tree_map(lambda a: jax.lax.with_sharding_constraint(a, batch), tree)
     state, planner, loop_keys = constrain(jax.vmap(lambda k: start(config, env, k))(keys))
     # Jitted, the step is traced once: its shapes (for the record buffers) come from the
-    # trace the loop body then reuses.
-    step = jax.jit(jax.vmap(lambda st, pl, k, sw: control_step(config, env, guard, task, st, pl, k, sw),
-                            in_axes=(0, 0, 0, sw_axis)))
+    # trace the loop body then reuses. Inlined, the loop compiles as if it were not jitted:
+    # a nested call changed XLA's loop optimisations on a GPU (190 kernels a step instead of
+    # 149, 4 % slower; docs/benchmarks.md, "Closed loop").
+    def control_steps(st, pl, k, sw):
+        return control_step(config, env, guard, task, st, pl, k, sw)
+
+    step = jax.jit(jax.vmap(control_steps, in_axes=(0, 0, 0, sw_axis)), inline=True)
     record_shape = jax.eval_shape(step, state, planner, loop_keys, switches)[2]
     buffers = constrain(jax.tree_util.tree_map(
         lambda a: jnp.zeros((a.shape[0], num_steps) + a.shape[1:], a.dtype), record_shape))

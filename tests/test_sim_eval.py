@@ -153,8 +153,10 @@ def test_a_closed_loop_traces_its_control_step_once(oval_env, oval_setup, monkey
     cfg = controllers.controller_config("dualguard", oval_setup.base_config.with_(samples=8, horizon=3, record=False))
     batch, keys, (env, guard, task) = closed_loop.mesh_placement(
         jax.devices()[:1], jax.random.split(jax.random.PRNGKey(1), 2), (env, oval_setup.guard, oval_setup.task))
-    closed_loop.run_placed.trace(cfg, 2, batch, env, guard, task, keys, None)
+    traced = closed_loop.run_placed.trace(cfg, 2, batch, env, guard, task, keys, None)
     assert len(traced_steps) == 1
+    # Inlined: a nested call of the step compiled to 41 more kernels a step on a GPU.
+    assert "@control_steps" not in traced.lower().as_text()
 
 
 @pytest.fixture(scope="module")

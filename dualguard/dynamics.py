@@ -6,6 +6,8 @@ need so they can never disagree:
 * ``f(x, u, d)``: continuous dynamics, state ``x (nx,)``, control ``u (nu,)``,
   disturbance ``d (nd,)``;
 * ``step(x, u, d, dt)``: one discrete step (Euler, or RK4 with ``integrator="rk4"``);
+  on parts it also runs from the control's *drive* (what ``f`` reads of ``u``, such as
+  the bicycle's ``(V, tan(delta))``), which the sample filter selects directly;
 * ``worst_disturbance(x, grad)``: ``argmin_d grad . f(x, u, d)``;
 * ``optimal_safe_control(x, grad)``: ``argmax_u min_d grad . f(x, u, d)`` in closed
   form, the paper's Eq. (9);
@@ -28,6 +30,24 @@ import numpy as np
 Parts = tuple  # tuple of arrays (or scalars), one per vector component
 
 INTEGRATORS = ("euler", "rk4")
+
+
+# tan(x) = x + x z P(z), z = x^2, on |x| <= pi/4: P of degree 6, fitted in float64 to the
+# relative error at 4000 Chebyshev nodes (weighted least squares), rounded to float32. In
+# float32 it is within 1 ulp of the correctly rounded tan there (sin(x) / cos(x): 2 ulp).
+TAN_SERIES = (0.33333349227905273, 0.13332679867744446, 0.05405799299478531, 0.021292243152856827,
+              0.010809898376464844, 0.00012191093264846131, 0.004360605962574482)
+TAN_SERIES_MAX = math.pi / 4
+
+
+def tan_series(x):
+    """``tan(x)`` for ``|x| <= pi/4`` (any shape) from :data:`TAN_SERIES`: multiply-adds
+    only, no range reduction and no branch (wrong outside that range)."""
+    z = x * x
+    p = TAN_SERIES[-1]
+    for c in TAN_SERIES[-2::-1]:
+        p = p * z + c
+    return x + x * z * p
 
 
 def wrap_angle(theta):
@@ -98,8 +118,28 @@ class _Model:
         raise NotImplementedError
 
     # --- parts math (overridden) --------------------------------------------------
-    def f_parts(self, x: Parts, u: Parts, d: Parts) -> Parts:
+    def drive_parts(self, u: Parts) -> Parts:
+        """What the dynamics read of a control ``u`` (``u`` itself unless a model says otherwise)."""
+        return u
+
+    def f_drive_parts(self, x: Parts, drive: Parts, d: Parts) -> Parts:
+        """``f`` from the control's :meth:`drive_parts`."""
         raise NotImplementedError
+
+    def boxed_drive_parts(self, u: Parts) -> Parts:
+        """:meth:`drive_parts` of a control inside :meth:`control_box` (a sampled one),
+        which a model may compute more cheaply (to float32 rounding)."""
+        return self.drive_parts(u)
+
+    def filtered_drive_parts(self, filtered, u_safe: Parts, u: Parts) -> Parts:
+        """:meth:`boxed_drive_parts` of ``where(filtered, u_safe, u)``, ``u_safe`` from
+        :meth:`safe_control_parts`. A model may compute it so that its transcendental
+        functions read ``u`` alone, not the filter's outcome: inside the fused GPU kernel
+        they can then run while the value lookup is in flight instead of after it."""
+        return self.boxed_drive_parts(tuple(jnp.where(filtered, s, c) for s, c in zip(u_safe, u)))
+
+    def f_parts(self, x: Parts, u: Parts, d: Parts) -> Parts:
+        return self.f_drive_parts(x, self.drive_parts(u), d)
 
     def safe_control_parts(self, x: Parts, grad: Parts) -> Parts:
         raise NotImplementedError
@@ -110,17 +150,21 @@ class _Model:
 
     def step_parts(self, x: Parts, u: Parts, d: Parts, dt: float) -> Parts:
         """One discrete step with ``u`` and ``d`` held constant; theta wrapped to ``[-pi, pi)``."""
+        return self.step_drive_parts(x, self.drive_parts(u), d, dt)
+
+    def step_drive_parts(self, x: Parts, drive: Parts, d: Parts, dt: float) -> Parts:
+        """:meth:`step_parts` from the control's :meth:`drive_parts`."""
         if self.integrator == "euler":
-            dx = self.f_parts(x, u, d)
+            dx = self.f_drive_parts(x, drive, d)
             nxt = tuple(xi + dt * dxi for xi, dxi in zip(x, dx))
         else:
             def shift(scale, k):
                 return tuple(xi + scale * ki for xi, ki in zip(x, k))
 
-            k1 = self.f_parts(x, u, d)
-            k2 = self.f_parts(shift(0.5 * dt, k1), u, d)
-            k3 = self.f_parts(shift(0.5 * dt, k2), u, d)
-            k4 = self.f_parts(shift(dt, k3), u, d)
+            k1 = self.f_drive_parts(x, drive, d)
+            k2 = self.f_drive_parts(shift(0.5 * dt, k1), drive, d)
+            k3 = self.f_drive_parts(shift(0.5 * dt, k2), drive, d)
+            k4 = self.f_drive_parts(shift(dt, k3), drive, d)
             nxt = tuple(
                 xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + e) for xi, a, b, c, e in zip(x, k1, k2, k3, k4)
             )
@@ -229,15 +273,34 @@ class KinematicBicycle(_Model):
     def control_box(self):
         return (tuple(self.speed_range), tuple(self.steer_range))
 
-    def f_parts(self, x, u, d):
-        theta = x[2]
+    def drive_parts(self, u):
         v, delta = u
+        # sin / cos: XLA's CPU tan is not vectorised and costs twice as much.
+        return (v, jnp.sin(delta) / jnp.cos(delta))
+
+    def f_drive_parts(self, x, drive, d):
+        theta = x[2]
+        v, tan_delta = drive
         return (
             v * jnp.cos(theta) + d[0],
             v * jnp.sin(theta) + d[1],
-            # sin / cos: XLA's CPU tan is not vectorised and costs twice as much.
-            v * (jnp.sin(delta) / jnp.cos(delta)) / self.wheelbase,
+            v * tan_delta / self.wheelbase,
         )
+
+    def boxed_drive_parts(self, u):
+        # Inside a steering range within +-pi/4 (the paper's is +-25 deg), a series with
+        # no branch, where sin / cos branch to a slow path for large angles.
+        if max(abs(s) for s in self.steer_range) > TAN_SERIES_MAX:
+            return self.drive_parts(u)
+        return (u[0], tan_series(u[1]))
+
+    def filtered_drive_parts(self, filtered, u_safe, u):
+        # u*_safe steers to an end of the range, whose tangent is a constant: the sample's
+        # own tangent is then the only one computed, and it does not wait for the filter.
+        v, tan_delta = self.boxed_drive_parts(u)
+        lo, hi = self.steer_range
+        tan_safe = jnp.where(u_safe[1] >= hi, np.float32(math.tan(hi)), np.float32(math.tan(lo)))
+        return (jnp.where(filtered, u_safe[0], v), jnp.where(filtered, tan_safe, tan_delta))
 
     def safe_control_parts(self, x, grad):
         # grad . f = V * (gx cos + gy sin + gth tan(delta) / L) + grad . d: tan is monotone,
@@ -286,12 +349,12 @@ class DubinsCar(_Model):
     def control_box(self):
         return ((-self.turn_rate_max, self.turn_rate_max),)
 
-    def f_parts(self, x, u, d):
+    def f_drive_parts(self, x, drive, d):
         theta = x[2]
         return (
             self.speed * jnp.cos(theta) + d[0],
             self.speed * jnp.sin(theta) + d[1],
-            u[0] + 0.0 * theta,
+            drive[0] + 0.0 * theta,
         )
 
     def safe_control_parts(self, x, grad):

@@ -113,8 +113,8 @@ def rollout_pallas(config, x0, nominal, noise, guard, task, switches=None, inter
             arrived = t > 0
             nominal_t = tuple(nominal_at(t * nu + i) for i in range(nu))
             noise_step = tuple(noise_at(t, i) for i in range(nu))
-            u, filtered = mppi.sampled_control(config, guard_k, x, nominal_t, noise_step, switches_k)
-            x_next = model.step_parts(x, u, zero_d, config.dt)
+            u, drive, filtered = mppi.sampled_control(config, guard_k, x, nominal_t, noise_step, switches_k)
+            x_next = model.step_drive_parts(x, drive, zero_d, config.dt)
             for i in range(nu):
                 controls_ref[t, i, :] = u[i]
             if record:

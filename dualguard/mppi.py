@@ -392,29 +392,30 @@ def sampled_control(config: MPPIConfig, guard: ValueGrid | None, x, nominal_t, n
             runs on a CPU (:func:`native_lookups` decides).
 
     Returns:
-        ``(u parts, filtered (B,) bool)``.
+        ``(u parts, drive parts, filtered (B,) bool)``: the drive is what the model's step
+        reads of ``u`` (the model's ``filtered_drive_parts``).
     """
     model = config.model
     lo, hi = model.control_bounds()
     u = tuple(jnp.clip(nominal_t[i] + noise_t[i], float(lo[i]), float(hi[i])) for i in range(model.nu))
     if not config.filter_samples:
-        return u, jnp.zeros_like(noise_t[0], dtype=bool)
+        return u, model.boxed_drive_parts(u), jnp.zeros_like(noise_t[0], dtype=bool)
 
     def xla_filter():
         v, grad = guard.value_and_grad_parts(x)
-        filtered = v <= config.filter_threshold
-        u_safe = model.safe_control_parts(x, grad)
-        return tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u)), filtered
+        return model.safe_control_parts(x, grad), v <= config.filter_threshold
 
+    # The CPU kernel returns u*_safe where it filters and u elsewhere, which the selection
+    # below keeps.
     if native_filter:
-        filtered_u, filtered = jax.lax.platform_dependent(
+        u_safe, filtered = jax.lax.platform_dependent(
             cpu=lambda: native.sample_filter(model, guard, config.filter_threshold, x, u), default=xla_filter)
     else:
-        filtered_u, filtered = xla_filter()
-    if switches is None:
-        return filtered_u, filtered
-    on = switches.filter_samples[0] > 0
-    return tuple(jnp.where(on, a, b) for a, b in zip(filtered_u, u)), filtered & on
+        u_safe, filtered = xla_filter()
+    if switches is not None:
+        filtered = filtered & (switches.filter_samples[0] > 0)
+    u_out = tuple(jnp.where(filtered, us, ui) for us, ui in zip(u_safe, u))
+    return u_out, model.filtered_drive_parts(filtered, u_safe, u), filtered
 
 
 def native_lookups(config: MPPIConfig, guard: ValueGrid | None, switches: Switches | None = None) -> tuple[bool, bool]:
@@ -461,11 +462,12 @@ def _value_parts(guard: ValueGrid, x, native_value: bool):
     return jax.lax.platform_dependent(cpu=lambda: native.value_lookup(guard, x), default=lambda: guard.value_parts(x))
 
 
-def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev, switches: Switches | None = None,
-            native_value: bool = False):
+def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, drive, v_prev,
+            switches: Switches | None = None, native_value: bool = False):
     """One model step under ``u`` and its stage cost with the safety term (on parts).
 
     Args:
+        drive: what the model's step reads of ``u`` (from :func:`sampled_control`).
         v_prev: ``V(x)`` (read by the shield cost only).
         switches: traced switches (default: the config's).
         native_value: read ``V`` with :func:`dualguard.native.value_lookup` where the
@@ -475,7 +477,7 @@ def advance(config: MPPIConfig, guard: ValueGrid | None, task: Any, x, u, v_prev
         ``(x_next parts, V(x_next) (or v_prev when unused), cost (B,))``.
     """
     zero_d = tuple(0.0 for _ in range(config.model.nd))
-    x_next = config.model.step_parts(x, u, zero_d, config.dt)
+    x_next = config.model.step_drive_parts(x, drive, zero_d, config.dt)
     cost, v_next = arrival_cost(config, guard, task, x_next, u, v_prev, switches, native_value)
     return x_next, v_next, cost
 
@@ -527,24 +529,25 @@ def rollout_scan(config: MPPIConfig, x0, nominal, noise, guard, task, switches: 
     x = tuple(jnp.broadcast_to(x0[i], (k,)) for i in range(model.nx))
     native_filter, native_value = native_lookups(config, guard, switches)
     v0 = _initial_value(config, guard, x, switches, native_value)
-    u0, filtered0 = sampled_control(config, guard, x, tuple(nominal[0, i] for i in range(nu)),
-                                    tuple(noise[:, 0, i] for i in range(nu)), switches, native_filter)
+    u0, drive0, filtered0 = sampled_control(config, guard, x, tuple(nominal[0, i] for i in range(nu)),
+                                            tuple(noise[:, 0, i] for i in range(nu)), switches, native_filter)
     # Inputs of iteration t are those of step t + 1 (the last iteration's are unused).
     next_nominal = jnp.concatenate([nominal[1:], nominal[-1:]], 0)
     next_noise = jnp.concatenate([noise[:, 1:], noise[:, -1:]], 1)
 
     def body(carry, inputs):
-        x, u, filtered, v, total, count = carry
+        x, u, drive, filtered, v, total, count = carry
         nominal_t, noise_t = inputs
-        x_next, v_next, cost = advance(config, guard, task, x, u, v, switches, native_value)
-        u_next, filtered_next = sampled_control(config, guard, x_next, tuple(nominal_t[i] for i in range(nu)),
-                                                tuple(noise_t[:, i] for i in range(nu)), switches, native_filter)
+        x_next, v_next, cost = advance(config, guard, task, x, u, drive, v, switches, native_value)
+        u_next, drive_next, filtered_next = sampled_control(
+            config, guard, x_next, tuple(nominal_t[i] for i in range(nu)), tuple(noise_t[:, i] for i in range(nu)),
+            switches, native_filter)
         out = (jnp.stack(x_next, -1) if config.record else None, jnp.stack(u, -1),
                filtered if config.record else None)
-        return (x_next, u_next, filtered_next, v_next, total + cost, count + filtered), out
+        return (x_next, u_next, drive_next, filtered_next, v_next, total + cost, count + filtered), out
 
-    init = (x, u0, filtered0, v0, jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.int32))
-    (x, _, _, _, total, count), (xs, us, filtered) = jax.lax.scan(
+    init = (x, u0, drive0, filtered0, v0, jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.int32))
+    (x, *_, total, count), (xs, us, filtered) = jax.lax.scan(
         body, init, (next_nominal, jnp.swapaxes(next_noise, 0, 1)))
     total = total + task.terminal_cost(x)
     if not config.record:

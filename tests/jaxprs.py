@@ -21,3 +21,13 @@ def pallas_calls(jaxpr) -> list[tuple]:
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
             calls.extend(pallas_calls(sub))
     return calls
+
+
+def primitive_names(jaxpr) -> list[str]:
+    """The primitive of every equation in ``jaxpr``, nested ones included, in program order."""
+    names = []
+    for eqn in jaxpr.eqns:
+        names.append(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            names.extend(primitive_names(sub))
+    return names

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dualguard.dynamics import DubinsCar, KinematicBicycle, model_from_params, wrap_angle
+from dualguard.dynamics import TAN_SERIES_MAX, DubinsCar, KinematicBicycle, model_from_params, tan_series, wrap_angle
 
 
 def _brute_force_safe(model, x, grad, n=61):
@@ -36,6 +36,39 @@ def test_safe_control_and_worst_disturbance_match_brute_force(model):
         assert closed == pytest.approx(_brute_force_safe(model, x, grad), abs=1e-4)  # the optimum is a corner
         lo, hi = model.control_bounds()
         assert np.all(np.asarray(u) >= lo - 1e-6) and np.all(np.asarray(u) <= hi + 1e-6)
+
+
+def test_tan_series_is_within_an_ulp_of_tan_up_to_45_degrees():
+    x = np.linspace(-TAN_SERIES_MAX, TAN_SERIES_MAX, 400001).astype(np.float32)
+    x = x[x != 0]
+    exact = np.tan(x.astype(np.float64))
+    ulps = np.abs(np.asarray(jax.jit(tan_series)(jnp.asarray(x)), np.float64) - exact) / np.spacing(
+        np.abs(exact).astype(np.float32))
+    assert ulps.max() <= 1.5, f"{ulps.max():.2f} ulp at x = {x[ulps.argmax()]}"
+    assert float(tan_series(jnp.float32(0.0))) == 0.0
+
+
+@pytest.mark.parametrize("steer_deg", [25.0, 60.0])
+def test_the_filtered_drive_is_the_drive_of_the_filtered_control(steer_deg):
+    """What the planner's step reads of a sampled control, filtered where the sample is:
+    the speed and tan(steering) of ``where(filtered, u*_safe, u)``, its tangent taken
+    before the filter (a series within +-45 degrees, sin / cos beyond)."""
+    model = KinematicBicycle(steer_range=(-math.radians(steer_deg), math.radians(steer_deg)))
+    rng = np.random.default_rng(3)
+    n = 4096
+    (v_lo, delta_lo), (v_hi, delta_hi) = model.control_bounds()
+    u = (jnp.asarray(rng.uniform(v_lo, v_hi, n), jnp.float32), jnp.asarray(rng.uniform(delta_lo, delta_hi, n), jnp.float32))
+    x = tuple(jnp.asarray(rng.normal(size=n), jnp.float32) for _ in range(3))
+    grad = tuple(jnp.asarray(rng.normal(size=n), jnp.float32) for _ in range(3))
+    filtered = jnp.asarray(rng.uniform(size=n) < 0.5)
+    u_safe = model.safe_control_parts(x, grad)
+    v, tan_delta = model.filtered_drive_parts(filtered, u_safe, u)
+    chosen = tuple(np.where(filtered, a, b) for a, b in zip(u_safe, u))
+    np.testing.assert_array_equal(v, chosen[0])
+    np.testing.assert_allclose(tan_delta, np.tan(chosen[1].astype(np.float64)), rtol=3e-7, atol=0)
+    assert set(np.unique(np.asarray(tan_delta)[np.asarray(filtered)])) <= {np.float32(math.tan(d)) for d in model.steer_range}
+    if steer_deg > 45:
+        np.testing.assert_array_equal(model.boxed_drive_parts(u)[1], model.drive_parts(u)[1])
 
 
 def test_rk4_is_more_accurate_than_euler():

@@ -208,6 +208,20 @@ def test_a_fused_controller_computes_nothing_for_the_kernel_before_it(problem):
     assert not set(rollout.invars) <= set(program.invars)
 
 
+@pytest.mark.parametrize("name, headings", [("obs_penalty", 1), ("dualguard", 2)])
+def test_the_fused_step_takes_only_the_headings_sine_and_cosine(problem, name, headings):
+    """The steering's tangent in the kernel is a series of multiply-adds, and a constant
+    where the sample is filtered: the only sines and cosines are the heading's, in the
+    model's step and (DualGuard) in u*_safe. On a GPU sin and cos branch to a slow path
+    for large angles, and after the filter they would wait for the value lookup."""
+    base, guard, task, x0 = problem
+    cfg = controller_config(name, base.with_(backend=FUSED))
+    state = mppi.init(cfg, jax.random.PRNGKey(5))
+    [(_, rollout)] = jaxprs.pallas_calls(placement.jit_plan(cfg).trace(state, x0, guard, task).jaxpr.jaxpr)
+    kernel = jaxprs.primitive_names(rollout.params["jaxpr"])
+    assert (kernel.count("sin"), kernel.count("cos"), kernel.count("tan")) == (headings, headings, 0)
+
+
 def test_vmap_over_cars_and_compile_once(problem):
     base, guard, task, _ = problem
     cfg = controller_config("dualguard", base)

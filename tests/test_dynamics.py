@@ -57,7 +57,7 @@ def test_the_filtered_drive_is_the_drive_of_the_filtered_control(steer_deg):
     rng = np.random.default_rng(3)
     n = 4096
     (v_lo, delta_lo), (v_hi, delta_hi) = model.control_bounds()
-    u = (jnp.asarray(rng.uniform(v_lo, v_hi, n), jnp.float32), jnp.asarray(rng.uniform(delta_lo, delta_hi, n), jnp.float32))
+    u = tuple(jnp.asarray(rng.uniform(lo, hi, n), jnp.float32) for lo, hi in ((v_lo, v_hi), (delta_lo, delta_hi)))
     x = tuple(jnp.asarray(rng.normal(size=n), jnp.float32) for _ in range(3))
     grad = tuple(jnp.asarray(rng.normal(size=n), jnp.float32) for _ in range(3))
     filtered = jnp.asarray(rng.uniform(size=n) < 0.5)
@@ -66,7 +66,8 @@ def test_the_filtered_drive_is_the_drive_of_the_filtered_control(steer_deg):
     chosen = tuple(np.where(filtered, a, b) for a, b in zip(u_safe, u))
     np.testing.assert_array_equal(v, chosen[0])
     np.testing.assert_allclose(tan_delta, np.tan(chosen[1].astype(np.float64)), rtol=3e-7, atol=0)
-    assert set(np.unique(np.asarray(tan_delta)[np.asarray(filtered)])) <= {np.float32(math.tan(d)) for d in model.steer_range}
+    ends = {np.float32(math.tan(d)) for d in model.steer_range}
+    assert set(np.unique(np.asarray(tan_delta)[np.asarray(filtered)])) <= ends
     if steer_deg > 45:
         np.testing.assert_array_equal(model.boxed_drive_parts(u)[1], model.drive_parts(u)[1])
 

@@ -139,7 +139,8 @@ def test_a_large_closed_loop_batch_runs_the_planner_for_its_size(oval_env, oval_
 
 def test_a_closed_loop_traces_its_control_step_once(oval_env, oval_setup, monkeypatch):
     """The loop sizes its record buffers from the step's shapes and then runs it: one
-    trace of the step serves both (two traces cost about 2 s of tracing a loop)."""
+    trace of the step serves both (two traces cost about 2 s of tracing a loop), and the
+    step is inlined where the loop is lowered."""
     from dualguard import controllers
 
     _, env = oval_env

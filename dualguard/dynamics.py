@@ -294,12 +294,16 @@ class KinematicBicycle(_Model):
             return self.drive_parts(u)
         return (u[0], tan_series(u[1]))
 
+    def steer_tangents(self) -> tuple[float, float]:
+        """``tan`` of the steering range's ends ``(lo, hi)``, where ``u*_safe`` steers."""
+        return math.tan(self.steer_range[0]), math.tan(self.steer_range[1])
+
     def filtered_drive_parts(self, filtered, u_safe, u):
         # u*_safe steers to an end of the range, whose tangent is a constant: the sample's
         # own tangent is then the only one computed, and it does not wait for the filter.
         v, tan_delta = self.boxed_drive_parts(u)
-        lo, hi = self.steer_range
-        tan_safe = jnp.where(u_safe[1] >= hi, np.float32(math.tan(hi)), np.float32(math.tan(lo)))
+        tan_lo, tan_hi = self.steer_tangents()
+        tan_safe = jnp.where(u_safe[1] >= self.steer_range[1], np.float32(tan_hi), np.float32(tan_lo))
         return (jnp.where(filtered, u_safe[0], v), jnp.where(filtered, tan_safe, tan_delta))
 
     def safe_control_parts(self, x, grad):
@@ -309,8 +313,9 @@ class KinematicBicycle(_Model):
         theta = x[2]
         gx, gy, gth = grad
         lo, hi = self.steer_range
+        tan_lo, tan_hi = self.steer_tangents()
         delta = jnp.where(gth >= 0, hi, lo)
-        turn = jnp.where(gth >= 0, gth * math.tan(hi), gth * math.tan(lo)) / self.wheelbase
+        turn = jnp.where(gth >= 0, gth * tan_hi, gth * tan_lo) / self.wheelbase
         bracket = gx * jnp.cos(theta) + gy * jnp.sin(theta) + turn
         v = jnp.where(bracket >= 0, self.speed_range[1], self.speed_range[0])
         return (v, delta)
@@ -319,7 +324,7 @@ class KinematicBicycle(_Model):
         return self.speed_range[1]
 
     def max_turn_rate(self):
-        return self.speed_range[1] * max(abs(math.tan(s)) for s in self.steer_range) / self.wheelbase
+        return self.speed_range[1] * max(abs(t) for t in self.steer_tangents()) / self.wheelbase
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
-import math
 import os
 import pathlib
 import shutil
@@ -262,9 +261,10 @@ def sample_filter(model, guard, threshold: float, x, u) -> tuple[tuple, jax.Arra
 def _filter_attributes(model, guard, threshold: float) -> tuple:
     """The sample filter's FFI attributes: the grid's, the threshold and the model's bounds."""
     (steer_lo, steer_hi), (v_lo, v_hi), f32 = model.steer_range, model.speed_range, np.float32
+    tan_lo, tan_hi = model.steer_tangents()
     return _grid_attributes(guard) + (
         ("threshold", f32(threshold)), ("v_lo", f32(v_lo)), ("v_hi", f32(v_hi)), ("steer_lo", f32(steer_lo)),
-        ("steer_hi", f32(steer_hi)), ("tan_lo", f32(math.tan(steer_lo))), ("tan_hi", f32(math.tan(steer_hi))),
+        ("steer_hi", f32(steer_hi)), ("tan_lo", f32(tan_lo)), ("tan_hi", f32(tan_hi)),
         ("wheelbase", f32(model.wheelbase)))
 
 
